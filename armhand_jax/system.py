@@ -43,6 +43,7 @@ Array = jax.Array
 _ARM_KEYS = ("name", "joints", "palm", "fingers")
 _FINGER_KEYS = ("name", "joints", "tip", "pad")
 _TOP_KEYS = ("arms", "object")
+_CHAIN_JOINTS = (int(mujoco.mjtJoint.mjJNT_HINGE), int(mujoco.mjtJoint.mjJNT_SLIDE))
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -122,7 +123,8 @@ def _load_spec(spec: Mapping | str | os.PathLike) -> dict:
 
 def _check_keys(d: Any, valid: Sequence[str], where: str, required: Sequence[str]) -> None:
     if not isinstance(d, Mapping):
-        raise SpecError(f"{where} must be a mapping with keys {list(valid)}, got {type(d).__name__}")
+        raise SpecError(
+            f"{where} must be a mapping with keys {list(valid)}, got {type(d).__name__}")
     for k in d:
         if k not in valid:
             opts = ", ".join(repr(v) for v in closest_first(str(k), valid))
@@ -288,7 +290,7 @@ def _build_meta(m: mujoco.MjModel, spec: dict) -> _Meta:
         if not isinstance(name, str) or name not in joint_names:
             raise unknown_name("joint", str(name), joint_names, where)
         j = joint_names.index(name)
-        if int(m.jnt_type[j]) not in (int(mujoco.mjtJoint.mjJNT_HINGE), int(mujoco.mjtJoint.mjJNT_SLIDE)):
+        if int(m.jnt_type[j]) not in _CHAIN_JOINTS:
             raise SpecError(f"joint {name!r} in {where} is not a hinge or slide joint; "
                             "arm and finger chains take hinge or slide joints only")
         return j

@@ -16,7 +16,6 @@ warnings.filterwarnings("ignore", message=".*warp.*")
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 import pytest  # noqa: E402
-
 from worlds import TWO_ARM_SPEC, TWO_ARM_XML  # noqa: E402
 
 
