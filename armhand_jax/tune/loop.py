@@ -1,0 +1,222 @@
+"""The gradient tuning loop: optax over a batched-rollout loss, with checkpoints and exact resume.
+
+``loss_fn(params, key) -> (loss, aux)`` is a pure function of the (constrained) params and a PRNG
+key — typically the mean over a batch of randomized MJX worlds of a closed-loop rollout cost,
+with diverged worlds masked (double-``where``) and counted in ``aux["diverged"]``. The loop
+optimises the unconstrained leaves of :mod:`armhand_jax.tune.transforms`:
+
+- gradients with a non-finite entry are zeroed and counted, and an iteration whose loss is not
+  finite makes no update, so the optimizer state never turns non-finite;
+- the key of iteration ``i`` is ``fold_in(PRNGKey(seed), i)``, so a run's result depends only
+  on its seed and settings, not on where it was interrupted;
+- every ``checkpoint_every`` iterations the whole state (iteration, params, optimizer state,
+  history) is written atomically to ``out_dir/checkpoint.pkl``; ``resume=True`` continues from it
+  to the same result as an uninterrupted run (a killed run loses at most the iterations since
+  its last checkpoint).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import pickle
+import tempfile
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from armhand_jax.errors import ConfigError
+from armhand_jax.tune.transforms import constrain, unconstrain
+
+CHECKPOINT = "checkpoint.pkl"
+
+
+@dataclass
+class TuneResult:
+    """What a tuning run returns: the tuned params, the start, and the per-iteration history."""
+
+    params: Any
+    params_initial: Any
+    history: list[dict] = field(default_factory=list)
+    iterations: int = 0
+    resumed_from: int | None = None
+
+    @property
+    def losses(self) -> np.ndarray:
+        return np.array([h["loss"] for h in self.history])
+
+
+def default_optimizer(learning_rate: float = 0.05,
+                      clip: float = 1.0) -> optax.GradientTransformation:
+    """Adam on the unconstrained leaves with global-norm gradient clipping."""
+    return optax.chain(optax.clip_by_global_norm(clip), optax.adam(learning_rate))
+
+
+def _to_host(tree):
+    return jax.tree.map(lambda x: np.asarray(x), tree)
+
+
+def _atomic_write(path: str, payload: bytes) -> None:
+    d = os.path.dirname(os.path.abspath(path))
+    fd, tmp = tempfile.mkstemp(dir=d, prefix=".tmp-", suffix=".part")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(payload)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+def to_jsonable(tree: Any) -> Any:
+    """Params pytree (dicts of arrays) -> nested lists/floats for ``params.json``."""
+    return jax.tree.map(lambda x: np.asarray(x).tolist(), tree)
+
+
+def run(
+    loss_fn: Callable[[Any, jax.Array], tuple[jax.Array, dict]],
+    params0: Any,
+    transform_spec: Any,
+    *,
+    iterations: int,
+    seed: int = 0,
+    optimizer: optax.GradientTransformation | None = None,
+    out_dir: str | None = None,
+    checkpoint_every: int = 5,
+    resume: bool = False,
+    progress: bool = True,
+    stop_after: int | None = None,
+) -> TuneResult:
+    """Tune ``params0`` for ``iterations`` steps of ``optimizer`` (default adam + clipping).
+
+    Args:
+      loss_fn: ``(params, key) -> (loss, aux)``; aux is a dict of scalars (e.g. "diverged",
+        "finite_fraction") recorded in the history.
+      params0: the starting gains (a pytree of arrays).
+      transform_spec: per-leaf transform names (see :mod:`armhand_jax.tune.transforms`).
+      out_dir: where ``checkpoint.pkl``, ``params.json`` and ``tune.json`` go (None: nowhere).
+      resume: continue from ``out_dir/checkpoint.pkl`` if present.
+      stop_after: end (as if interrupted, after checkpointing) once this iteration is reached.
+    """
+    if iterations < 0:
+        raise ConfigError(f"tune.iterations must be >= 0, got {iterations}")
+    if checkpoint_every < 1:
+        raise ConfigError(f"tune.checkpoint_every must be >= 1, got {checkpoint_every}")
+    opt = optimizer or default_optimizer()
+    raw = unconstrain(params0, transform_spec)
+    opt_state = opt.init(raw)
+    history: list[dict] = []
+    start, resumed = 0, None
+    ckpt_path = os.path.join(out_dir, CHECKPOINT) if out_dir else None
+    if out_dir:
+        os.makedirs(out_dir, exist_ok=True)
+    if resume and ckpt_path and os.path.exists(ckpt_path):
+        with open(ckpt_path, "rb") as f:
+            ck = pickle.load(f)
+        if ck["seed"] != seed:
+            raise ConfigError(
+                f"checkpoint in {out_dir} was made with seed {ck['seed']}, not {seed}")
+        treedef = jax.tree.structure(raw)
+        if jax.tree.structure(ck["raw"]) != treedef:
+            raise ConfigError(f"checkpoint in {out_dir} holds params of another structure")
+        raw = jax.tree.map(jnp.asarray, ck["raw"])
+        opt_state = jax.tree.map(jnp.asarray, ck["opt_state"])
+        history = ck["history"]
+        start = resumed = ck["iteration"]
+
+    def objective(raw_p, key):
+        return loss_fn(constrain(raw_p, transform_spec), key)
+
+    grad_fn = jax.jit(jax.value_and_grad(objective, has_aux=True))
+
+    @jax.jit
+    def apply(raw_p, opt_state, grads, loss):
+        finite = jax.tree.map(jnp.isfinite, grads)
+        n_bad = sum(jnp.sum(~f) for f in jax.tree.leaves(finite))
+        grads = jax.tree.map(lambda g, f: jnp.where(f, g, 0.0), grads, finite)
+        gnorm = optax.tree_utils.tree_norm(grads)
+        updates, new_state = opt.update(grads, opt_state, raw_p)
+        new_raw = optax.apply_updates(raw_p, updates)
+        ok = jnp.isfinite(loss)
+        new_raw = jax.tree.map(lambda a, b: jnp.where(ok, a, b), new_raw, raw_p)
+        new_state = jax.tree.map(lambda a, b: jnp.where(ok, a, b), new_state, opt_state)
+        return new_raw, new_state, gnorm, n_bad
+
+    def save(it):
+        if not ckpt_path:
+            return
+        payload = pickle.dumps({"iteration": it, "seed": seed, "raw": _to_host(raw),
+                                "opt_state": _to_host(opt_state), "history": history})
+        _atomic_write(ckpt_path, payload)
+
+    base = jax.random.PRNGKey(seed)
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=iterations, initial=start, desc="tune", unit="it")
+    t_run = time.perf_counter()
+    for it in range(start, iterations):
+        t0 = time.perf_counter()
+        key = jax.random.fold_in(base, it)
+        (loss, aux), grads = grad_fn(raw, key)
+        raw, opt_state, gnorm, n_bad = apply(raw, opt_state, grads, loss)
+        loss = float(loss)
+        rec = {"iteration": it, "loss": loss, "grad_norm": float(gnorm),
+               "nonfinite_grad_entries": int(n_bad), "wall_time_s": time.perf_counter() - t0}
+        rec.update({k: float(v) for k, v in aux.items()})
+        history.append(rec)
+        if bar is not None:
+            bar.update(1)
+            bar.set_postfix(loss=f"{loss:.4g}")
+        done = it + 1
+        if done % checkpoint_every == 0 or done == iterations:
+            save(done)
+        if stop_after is not None and done >= stop_after:
+            save(done)
+            break
+    if bar is not None:
+        bar.close()
+    result = TuneResult(params=constrain(raw, transform_spec), params_initial=params0,
+                        history=history, iterations=len(history), resumed_from=resumed)
+    if out_dir:
+        write_outputs(result, out_dir, wall_time_s=time.perf_counter() - t_run)
+    return result
+
+
+def write_outputs(result: TuneResult, out_dir: str, wall_time_s: float | None = None) -> None:
+    """``params.json`` (tuned and initial gains), ``tune.json`` (history) and ``loss.png``."""
+    with open(os.path.join(out_dir, "params.json"), "w") as f:
+        json.dump({"params": to_jsonable(result.params),
+                   "params_initial": to_jsonable(result.params_initial)}, f, indent=2)
+    summary = {"iterations": result.iterations, "resumed_from": result.resumed_from,
+               "wall_time_s": wall_time_s, "history": result.history}
+    if result.history:
+        summary["loss_initial"] = result.history[0]["loss"]
+        summary["loss_final"] = result.history[-1]["loss"]
+    with open(os.path.join(out_dir, "tune.json"), "w") as f:
+        json.dump(summary, f, indent=2)
+    if result.history:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        fig, ax = plt.subplots(1, 2, figsize=(9, 3.2))
+        ax[0].semilogy(result.losses)
+        ax[0].set_xlabel("iteration")
+        ax[0].set_ylabel("loss")
+        ax[1].semilogy([h["grad_norm"] + 1e-16 for h in result.history])
+        ax[1].set_xlabel("iteration")
+        ax[1].set_ylabel("gradient norm")
+        fig.tight_layout()
+        fig.savefig(os.path.join(out_dir, "loss.png"), dpi=110)
+        plt.close(fig)

@@ -1,0 +1,136 @@
+"""The tuning loop: transforms, masking of non-finite gradients, and exact resume after SIGKILL."""
+
+import json
+import os
+import pickle
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from armhand_jax.errors import ConfigError
+from armhand_jax.tune import constrain, run, unconstrain
+
+
+def test_transforms_round_trip_and_respect_their_ranges():
+    spec = {"k": "log", "d": "softplus", "r": "unit", "b": "identity"}
+    p = {"k": jnp.array([900.0, 30.0]), "d": jnp.array(120.0), "r": jnp.array(0.3),
+         "b": jnp.array(-2.0)}
+    raw = unconstrain(p, spec)
+    back = constrain(raw, spec)
+    for k in p:
+        np.testing.assert_allclose(back[k], p[k], rtol=1e-10)
+    wild = jax.tree.map(lambda x: x + 50.0, raw)
+    out = constrain(wild, spec)
+    assert bool(jnp.all(out["k"] > 0)) and float(out["d"]) > 0 and 0 < float(out["r"]) <= 1
+
+
+def test_log_transform_refuses_non_positive_gain():
+    with pytest.raises(ConfigError, match="positive"):
+        unconstrain({"k": jnp.array(-1.0)}, {"k": "log"})
+
+
+def test_unknown_transform_lists_valid_ones():
+    with pytest.raises(ConfigError, match="valid: log, softplus, unit, identity"):
+        constrain({"k": jnp.array(1.0)}, {"k": "exp"})
+
+
+def test_loop_reduces_a_quadratic_and_records_history(tmp_path):
+    target = jnp.array([5.0, 0.2])
+
+    def loss(p, key):
+        return jnp.sum((jnp.log(p["k"]) - jnp.log(target)) ** 2), {"diverged": 0.0}
+
+    res = run(loss, {"k": jnp.array([1.0, 1.0])}, {"k": "log"}, iterations=150, seed=0,
+              out_dir=str(tmp_path), progress=False)
+    np.testing.assert_allclose(res.params["k"], target, rtol=2e-2)
+    assert res.losses[-1] < 1e-3 * res.losses[0]
+    tune = json.loads((tmp_path / "tune.json").read_text())
+    assert tune["iterations"] == 150 and len(tune["history"]) == 150
+    assert (tmp_path / "loss.png").stat().st_size > 1000
+    params = json.loads((tmp_path / "params.json").read_text())
+    np.testing.assert_allclose(params["params"]["k"], np.asarray(res.params["k"]))
+
+
+def test_nonfinite_gradients_are_zeroed_and_nonfinite_losses_make_no_update():
+    def loss(p, key):
+        # a "diverged world" whose NaN reaches the gradient but is masked out of the loss value
+        bad = jnp.sqrt(-p["k"])
+        return jnp.sum((p["k"] - 2.0) ** 2) + 0.0 * jnp.where(True, 0.0, bad), {}
+
+    res = run(loss, {"k": jnp.array(1.0)}, {"k": "identity"}, iterations=20, progress=False)
+    assert float(res.params["k"]) == 1.0  # the NaN-carrying gradient was zeroed, not applied
+    assert all(h["nonfinite_grad_entries"] == 1 and np.isfinite(h["loss"]) for h in res.history)
+
+    def nan_loss(p, key):
+        return jnp.nan * p["k"], {}
+
+    res2 = run(nan_loss, {"k": jnp.array(1.5)}, {"k": "identity"}, iterations=5, progress=False)
+    assert float(res2.params["k"]) == 1.5
+    assert all(h["nonfinite_grad_entries"] == 1 for h in res2.history)
+
+
+SCRIPT = textwrap.dedent(
+    """
+    import sys, time, jax, jax.numpy as jnp
+    jax.config.update("jax_enable_x64", True)
+    from armhand_jax.tune import run
+    out, resume = sys.argv[1], sys.argv[2] == "1"
+    def slow(x):
+        time.sleep(0.03)
+    def loss(p, key):
+        jax.debug.callback(slow, p["k"])
+        noise = jax.random.normal(key, (3,))
+        return jnp.sum((p["k"] - 1.0 - 0.1 * noise) ** 2), {"diverged": 0.0}
+    run(loss, {"k": jnp.array([3.0, 0.5, 2.0])}, {"k": "softplus"}, iterations=60, seed=7,
+        out_dir=out, checkpoint_every=1, resume=resume, progress=False)
+    print("DONE")
+    """
+)
+
+
+def _final(out):
+    with open(os.path.join(out, "checkpoint.pkl"), "rb") as f:
+        ck = pickle.load(f)
+    return ck
+
+
+def test_tuning_killed_with_sigkill_resumes_to_the_same_result(tmp_path):
+    a, b = str(tmp_path / "uninterrupted"), str(tmp_path / "killed")
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    p = subprocess.run([sys.executable, "-c", SCRIPT, a, "0"], env=env, capture_output=True,
+                       text=True, timeout=300)
+    assert p.returncode == 0 and "DONE" in p.stdout, p.stderr[-2000:]
+
+    proc = subprocess.Popen([sys.executable, "-c", SCRIPT, b, "0"], env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    ck_path = os.path.join(b, "checkpoint.pkl")
+    deadline = time.time() + 240
+    while time.time() < deadline:
+        if os.path.exists(ck_path):
+            try:
+                if _final(b)["iteration"] >= 10:
+                    break
+            except Exception:  # being replaced right now
+                pass
+        time.sleep(0.05)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    killed_at = _final(b)["iteration"]
+    assert 10 <= killed_at < 60, killed_at
+
+    p = subprocess.run([sys.executable, "-c", SCRIPT, b, "1"], env=env, capture_output=True,
+                       text=True, timeout=300)
+    assert p.returncode == 0 and "DONE" in p.stdout, p.stderr[-2000:]
+    ra, rb = _final(a), _final(b)
+    assert ra["iteration"] == rb["iteration"] == 60
+    np.testing.assert_array_equal(ra["raw"]["k"], rb["raw"]["k"])
+    assert [h["loss"] for h in ra["history"]] == [h["loss"] for h in rb["history"]]
+    tune_b = json.loads(open(os.path.join(b, "tune.json")).read())
+    assert tune_b["resumed_from"] == killed_at
