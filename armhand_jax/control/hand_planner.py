@@ -1,0 +1,308 @@
+"""Hand internal-force dynamic planner of chapter 5, (5.1) and its normal projection (5.8).
+
+Each finger j has its own planner, written in its contact frame Sigma_cj (5.1)::
+
+    M_df nudot + K_df nu + K_pf dx = K_pf x_f
+    x_f = C_f (h_Id - h_I) + C_I int_0^t (h_Id - h_I) ds
+
+``nu`` is the reference twist of the contact point relative to the wrist, ``dx = [dr; deps]``
+the displacement of the reference contact frame from its rest frame (position, and the vector
+part of the relative quaternion), ``h_Id`` / ``h_I`` the desired / measured internal wrench of
+the contact, ``[f; 0]``. The planner is a mass-spring-damper driven by a PI action on the
+internal-force error; its output (reference pose, twist and acceleration of each contact point,
+relative to the wrist) feeds the second-order CLIK (5.6) of :mod:`armhand_jax.control.clik2`.
+At rest ``dx = x_f``, and since ``x_f`` can only be constant when the integral is, the force
+error is driven to zero.
+
+Two readings of (5.1), stated here because the printed equation admits others:
+
+- its right-hand side is written ``K_p x_f``; we read that gain as ``K_pf`` (the reference
+  settles where ``dx = x_f``). A separate gain there would only rescale ``C_f`` and ``C_I``.
+- the orientation part is the vector part of ``Q_{a,d} * Q_{a,s}^{-1}`` (reference relative to
+  rest). The printed ``Q_{a,s} * Q_{a,d}^{-1}`` has the opposite sign from the position part
+  ``r_d - r_s`` and would turn the rotational spring into a destabilising one.
+
+Sign convention: internal forces are those the finger applies to the object; a positive force
+error (too little squeeze) moves the reference into the object, along the contact normal.
+
+For an underactuated hand that measures only normal contact forces (the BarrettHand of 5.2),
+(5.1) is projected on the contact normal: one scalar planner per finger
+(:func:`normal_planner_step`), whose reference moves along ``n_j``; the CLIK then uses the
+normal-projected finger Jacobian ``J_f^n = diag(n_j^T J_fj^p)`` of (5.8)
+(:func:`normal_jacobian`).
+
+Every function is written for one world (and, where it says so, one finger); ``vmap`` them.
+Gains are diagonal: vectors of the diagonal entries, positive.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from armhand_jax.errors import InputError
+from armhand_jax.spatial import (
+    axis_angle_to_quat,
+    block_rotation,
+    quat_mul,
+    quat_to_mat,
+)
+
+Array = jax.Array
+
+
+# ----------------------------------------------------------------------------------------------
+# 6-D planner of one finger in its contact frame, (5.1)
+# ----------------------------------------------------------------------------------------------
+class PlannerGains(NamedTuple):
+    """Diagonal gains of (5.1) for one finger (each (6,), or a scalar broadcast), positive.
+
+    ``M``: M_df, ``K_d``: K_df, ``K_p``: K_pf, ``C_f``: C_f (compliance, m/N), ``C_I``: C_I.
+    """
+
+    M: Array
+    K_d: Array
+    K_p: Array
+    C_f: Array
+    C_I: Array
+
+
+class PlannerState(NamedTuple):
+    """State of one finger's planner, contact-frame coordinates.
+
+    dr: (3,) reference position minus rest position, Sigma_c coordinates.
+    dquat: (4,) rotation of the reference contact frame relative to the rest one, [w, x, y, z],
+      expressed in the rest contact frame (R_{a,d} = R_{a,s} R(dquat)).
+    nu: (6,) reference twist [v; w] of the contact relative to the wrist, Sigma_c coordinates.
+    integral: (6,) integral of the internal-wrench error h_Id - h_I.
+    """
+
+    dr: Array
+    dquat: Array
+    nu: Array
+    integral: Array
+
+
+def planner_init(dtype=None) -> PlannerState:
+    """The planner at rest: reference on the rest frame, zero twist, zero integral."""
+    dtype = dtype or jnp.zeros(()).dtype
+    return PlannerState(
+        dr=jnp.zeros(3, dtype),
+        dquat=jnp.array([1.0, 0.0, 0.0, 0.0], dtype),
+        nu=jnp.zeros(6, dtype),
+        integral=jnp.zeros(6, dtype),
+    )
+
+
+def planner_displacement(state: PlannerState) -> Array:
+    """(6,) dx = [dr; deps], deps = vector part of dquat with its scalar part made >= 0."""
+    sign = jnp.where(state.dquat[0] < 0, -1.0, 1.0)
+    return jnp.concatenate([state.dr, sign * state.dquat[1:]])
+
+
+def planner_acceleration(gains: PlannerGains, state: PlannerState, h_err: Array,
+                         integral: Array) -> Array:
+    """(6,) reference acceleration nudot of (5.1), contact frame, for the error ``h_err`` (6,)
+    and the error ``integral`` (6,)."""
+    x_f = gains.C_f * h_err + gains.C_I * integral
+    dx = planner_displacement(state)
+    return (gains.K_p * x_f - gains.K_d * state.nu - gains.K_p * dx) / gains.M
+
+
+def planner_step(gains: PlannerGains, state: PlannerState, h_Id: Array, h_I: Array,
+                 dt: float) -> tuple[PlannerState, Array]:
+    """One period ``dt`` of the planner (5.1) of one finger (semi-implicit Euler).
+
+    Args:
+      gains: :class:`PlannerGains`.
+      state: :class:`PlannerState`.
+      h_Id: (6,) desired internal wrench [f; 0] of the contact, Sigma_c coordinates.
+      h_I: (6,) measured internal wrench, Sigma_c coordinates.
+      dt: the hand's control period (s).
+
+    Returns:
+      (new state, nudot (6,)) with nudot the reference acceleration used for the update.
+    """
+    h_err = h_Id - h_I
+    integral = state.integral + dt * h_err
+    nudot = planner_acceleration(gains, state, h_err, integral)
+    nu = state.nu + dt * nudot
+    dr = state.dr + dt * nu[:3]
+    # dquat is expressed in the rest frame and nu's angular part in the contact frame, whose
+    # rest orientation is that frame: left-multiply by the incremental rotation.
+    dquat = quat_mul(axis_angle_to_quat(dt * nu[3:]), state.dquat)
+    dquat = dquat / jnp.linalg.norm(dquat)
+    return PlannerState(dr=dr, dquat=dquat, nu=nu, integral=integral), nudot
+
+
+class ContactReference(NamedTuple):
+    """Reference of a contact point relative to the wrist frame Sigma_a (palm coordinates).
+
+    r: (3,) position; R: (3, 3) orientation of the reference contact frame; nu: (6,) twist;
+    nudot: (6,) acceleration.
+    """
+
+    r: Array
+    R: Array
+    nu: Array
+    nudot: Array
+
+
+def planner_reference(state: PlannerState, nudot: Array, r_s: Array,
+                      R_s: Array) -> ContactReference:
+    """Contact-point reference in palm coordinates from a planner state, (5.1).
+
+    Args:
+      state: the finger's :class:`PlannerState` (contact-frame coordinates).
+      nudot: (6,) its reference acceleration, contact frame.
+      r_s: (3,) rest position of the contact point relative to Sigma_a, palm coordinates.
+      R_s: (3, 3) rest orientation of the contact frame relative to Sigma_a.
+    """
+    T = block_rotation(R_s)
+    return ContactReference(
+        r=r_s + R_s @ state.dr,
+        R=R_s @ quat_to_mat(state.dquat),
+        nu=T @ state.nu,
+        nudot=T @ nudot,
+    )
+
+
+# ----------------------------------------------------------------------------------------------
+# Normal projection for an underactuated hand with normal-force feedback only (5.2, (5.8))
+# ----------------------------------------------------------------------------------------------
+class NormalPlannerState(NamedTuple):
+    """Normal-projected planners of all N fingers (one world).
+
+    dx: (N,) reference displacement from rest along each contact normal (m).
+    nu: (N,) its rate; integral: (N,) integral of the normal-force error (N s).
+    """
+
+    dx: Array
+    nu: Array
+    integral: Array
+
+
+def normal_planner_init(n_fingers: int, dtype=None) -> NormalPlannerState:
+    """All N normal planners at rest."""
+    dtype = dtype or jnp.zeros(()).dtype
+    z = jnp.zeros(n_fingers, dtype)
+    return NormalPlannerState(dx=z, nu=z, integral=z)
+
+
+def normal_planner_step(gains: PlannerGains, state: NormalPlannerState, f_nd: Array,
+                        f_n: Array, dt: float) -> tuple[NormalPlannerState, Array]:
+    """One period of (5.1) projected on the contact normals, for all N fingers.
+
+    Args:
+      gains: :class:`PlannerGains` whose leaves are scalars or (N,) (one entry per finger:
+        the normal-direction entries of M_df, K_df, K_pf, C_f, C_I).
+      state: :class:`NormalPlannerState`.
+      f_nd: (N,) desired normal (internal) forces, positive when squeezing.
+      f_n: (N,) measured normal forces.
+      dt: the hand's control period (s).
+
+    Returns:
+      (new state, nudot (N,)).
+    """
+    err = f_nd - f_n
+    integral = state.integral + dt * err
+    x_f = gains.C_f * err + gains.C_I * integral
+    nudot = (gains.K_p * x_f - gains.K_d * state.nu - gains.K_p * state.dx) / gains.M
+    nu = state.nu + dt * nudot
+    dx = state.dx + dt * nu
+    return NormalPlannerState(dx=dx, nu=nu, integral=integral), nudot
+
+
+def normal_reference(state: NormalPlannerState, nudot: Array, r_s: Array,
+                     normals: Array) -> tuple[Array, Array, Array]:
+    """Contact-point references along the normals: (r_d, nu_d, nudot_d), each (N, 3).
+
+    Args:
+      r_s: (N, 3) rest contact positions; normals: (N, 3) unit contact normals pointing into the
+        object; both in the same frame (the reference is expressed in it).
+    """
+    n = normals
+    return r_s + state.dx[:, None] * n, state.nu[:, None] * n, nudot[:, None] * n
+
+
+def normal_jacobian(J_p: Array, normals: Array) -> Array:
+    """Normal-projected hand Jacobian of (5.8): diag(n_1^T J_f1^p, ..., n_N^T J_fN^p).
+
+    Args:
+      J_p: (N, 3, m) positional Jacobian of each fingertip with respect to its own m actuated
+        coordinates (m = 1 for the BarrettHand's one motor per finger).
+      normals: (N, 3) contact normals, in the frame of J_p's rows.
+
+    Returns:
+      (N, N*m) block-diagonal Jacobian mapping the actuated finger rates to the normal rates.
+    """
+    J_p = jnp.asarray(J_p)
+    normals = jnp.asarray(normals)
+    if J_p.ndim != 3 or J_p.shape[1] != 3 or normals.shape != (J_p.shape[0], 3):
+        raise InputError(f"normal_jacobian needs J_p (N, 3, m) and normals (N, 3); got "
+                         f"{J_p.shape} and {normals.shape}")
+    N, _, m = J_p.shape
+    rows = jnp.einsum("ni,nim->nm", normals, J_p)  # (N, m)
+    eye = jnp.eye(N, dtype=rows.dtype)
+    return (eye[:, :, None] * rows[:, None, :]).reshape(N, N * m)
+
+
+# ----------------------------------------------------------------------------------------------
+# Self-balancing desired internal forces
+# ----------------------------------------------------------------------------------------------
+def normal_grasp_matrix(p: Array, normals: Array, center: Array) -> Array:
+    """(6, N) grasp matrix of frictionless point contacts at ``p`` (N, 3) with unit normals
+    ``normals`` (N, 3) about the point ``center`` (3,): column j = [n_j; (p_j - c) x n_j]
+    (the normal columns of (2.66) with the selection of a frictionless contact)."""
+    r = p - center
+    return jnp.concatenate([normals.T, jnp.cross(r, normals).T], axis=0)
+
+
+def self_balancing_normal_forces(G_n: Array, f_nd: Array, damping: float | None = None) -> Array:
+    """Nearest self-balancing set of normal forces to ``f_nd`` (N,): (I - G_n^+ G_n) f_nd.
+
+    The desired forces of (5.1) must be internal forces, i.e. lie in the null space of the grasp
+    matrix (zero net wrench on the object). ``G_n`` (6, N) is the normal grasp matrix
+    (:func:`normal_grasp_matrix`); G_n^+ a damped right pseudo-inverse, ``damping`` relative
+    to the mean eigenvalue of G_n G_n^T, so a rank-deficient grasp (normals through one point,
+    as in the symmetric grasp of 5.2) is fine and the gradient finite; by default 100 machine
+    epsilons of the dtype, so the projection is exact to rounding on well-posed grasps.
+    """
+    if damping is None:
+        damping = 100.0 * float(jnp.finfo(G_n.dtype).eps)
+    GGt = G_n @ G_n.T
+    scale = jnp.trace(GGt) / GGt.shape[0] + 1e-30
+    GGt = GGt + damping * scale * jnp.eye(G_n.shape[0], dtype=G_n.dtype)
+    return f_nd - G_n.T @ jnp.linalg.solve(GGt, G_n @ f_nd)
+
+
+def check_normal_setpoint(f_nd) -> np.ndarray:
+    """Host check of desired normal forces: finite and positive (a finger that does not squeeze
+    cannot hold an internal force); returns them as numpy."""
+    f = np.asarray(f_nd, dtype=float)
+    if f.ndim != 1 or not np.all(np.isfinite(f)) or np.any(f <= 0):
+        raise InputError(f"desired normal forces must be a finite positive (N,) vector, got {f}")
+    return f
+
+
+__all__ = [
+    "ContactReference",
+    "NormalPlannerState",
+    "PlannerGains",
+    "PlannerState",
+    "check_normal_setpoint",
+    "normal_grasp_matrix",
+    "normal_jacobian",
+    "normal_planner_init",
+    "normal_planner_step",
+    "normal_reference",
+    "planner_acceleration",
+    "planner_displacement",
+    "planner_init",
+    "planner_reference",
+    "planner_step",
+    "self_balancing_normal_forces",
+]
