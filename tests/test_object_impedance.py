@@ -1,0 +1,560 @@
+"""Chapter 4 controller (4.1)-(4.9): object impedance, internal forces, grasp cost and virtual
+forces, direct force control with dynamic compensation. References: MuJoCo C (a free rigid
+body), closed forms, scipy rotations, central finite differences, small analytic arms."""
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from armhand_jax import InputError
+from armhand_jax.control import object_impedance as oi
+
+RNG = np.random.default_rng(4)
+
+
+def _rot(axis, angle):
+    return Rotation.from_rotvec(np.asarray(axis, float) / np.linalg.norm(axis) * angle).as_matrix()
+
+
+def _spd(n, rng, lo=0.5, hi=3.0):
+    Q, _ = np.linalg.qr(rng.normal(size=(n, n)))
+    return Q @ np.diag(rng.uniform(lo, hi, n)) @ Q.T
+
+
+def _skew(v):
+    return np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
+
+
+# --------------------------------------------------------------------------------------------
+# h_Delta, orientation error
+# --------------------------------------------------------------------------------------------
+
+
+def test_orientation_error_is_the_quaternion_of_the_mutual_rotation_in_world_frame():
+    for _ in range(5):
+        R_o = Rotation.random(random_state=RNG).as_matrix()
+        axis, th = RNG.normal(size=3), RNG.uniform(0.1, 3.0)
+        R_od = _rot(axis, th) @ R_o  # world-frame rotation error of angle th about axis
+        eta, eps = oi.orientation_error(jnp.array(R_o), jnp.array(R_od))
+        a = axis / np.linalg.norm(axis)
+        np.testing.assert_allclose(eta, np.cos(th / 2), atol=1e-12)
+        np.testing.assert_allclose(eps, np.sin(th / 2) * a, atol=1e-12)
+        # object-frame vector part from scipy's quaternion of R_o^T R_od (x, y, z, w)
+        qs = Rotation.from_matrix(R_o.T @ R_od).as_quat()
+        qs = qs * np.sign(qs[3])
+        np.testing.assert_allclose(R_o.T @ np.asarray(eps), qs[:3], atol=1e-12)
+
+
+def _h_delta_as_printed(p_o, R_o, p_od, R_od, K_p, K_o):
+    """Independent numpy/scipy transcription of h_Delta in (4.1)."""
+    dp = p_od - p_o
+    q = Rotation.from_matrix(R_o.T @ R_od).as_quat()
+    q = q * np.sign(q[3])
+    eta, eps = q[3], R_o @ q[:3]
+    Kp1 = 0.5 * R_od @ K_p @ R_od.T + 0.5 * R_o @ K_p @ R_o.T
+    Kpo = 0.5 * _skew(dp) @ R_od @ K_p @ R_od.T
+    Ko1 = 2 * (eta * np.eye(3) - _skew(eps)) @ R_o @ K_o @ R_o.T
+    return np.concatenate([Kp1 @ dp, Kpo @ dp + Ko1 @ eps])
+
+
+def test_elastic_wrench_matches_a_transcription_of_the_printed_stiffness_blocks():
+    f = jax.jit(oi.elastic_wrench)
+    for _ in range(5):
+        R_o = Rotation.random(random_state=RNG).as_matrix()
+        R_od = Rotation.random(random_state=RNG).as_matrix()
+        p_o, p_od = RNG.normal(size=3), RNG.normal(size=3)
+        K_p, K_o = _spd(3, RNG, 100, 3000), _spd(3, RNG, 1, 20)
+        h = f(*(jnp.array(x) for x in (p_o, R_o, p_od, R_od, K_p, K_o)))
+        np.testing.assert_allclose(h, _h_delta_as_printed(p_o, R_o, p_od, R_od, K_p, K_o),
+                                   rtol=1e-11, atol=1e-9)
+
+
+def test_elastic_moment_is_ko_sin_theta_about_the_error_axis_for_isotropic_ko():
+    k_o = 12.0
+    for th in (1e-3, 0.3, 1.2, 2.9):
+        R_o = Rotation.random(random_state=RNG).as_matrix()
+        axis = RNG.normal(size=3)
+        R_od = _rot(axis, th) @ R_o
+        p = jnp.zeros(3)
+        h = oi.elastic_wrench(p, jnp.array(R_o), p, jnp.array(R_od), jnp.eye(3) * 3e3,
+                              jnp.eye(3) * k_o)
+        np.testing.assert_allclose(h[:3], 0.0, atol=1e-12)
+        np.testing.assert_allclose(h[3:], k_o * np.sin(th) * axis / np.linalg.norm(axis),
+                                   atol=1e-11)
+
+
+def test_elastic_moment_is_the_world_frame_stiffness_for_small_rotation_errors():
+    R_o = Rotation.random(random_state=RNG).as_matrix()
+    K_o = _spd(3, RNG, 2, 20)
+    direction = RNG.normal(size=3)
+    rel = []
+    for size in (1e-3, 1e-4):
+        delta = direction * size / np.linalg.norm(direction)
+        R_od = Rotation.from_rotvec(delta).as_matrix() @ R_o
+        p = jnp.zeros(3)
+        h = oi.elastic_wrench(p, jnp.array(R_o), p, jnp.array(R_od), jnp.eye(3), jnp.array(K_o))
+        lin = R_o @ K_o @ R_o.T @ delta
+        rel.append(np.linalg.norm(np.asarray(h[3:]) - lin) / np.linalg.norm(lin))
+    # first-order agreement: the relative error is O(|delta|) and shrinks with it
+    assert rel[0] < 5e-3 and rel[1] < 5e-4 and rel[1] < 0.2 * rel[0]
+
+
+def test_elastic_force_is_the_rotated_stiffness_when_orientations_agree():
+    R_o = Rotation.random(random_state=RNG).as_matrix()
+    K_p = _spd(3, RNG, 100, 3000)
+    dp = RNG.normal(size=3) * 0.01
+    h = oi.elastic_wrench(jnp.zeros(3), jnp.array(R_o), jnp.array(dp), jnp.array(R_o),
+                          jnp.array(K_p), jnp.eye(3))
+    Kw = R_o @ K_p @ R_o.T
+    np.testing.assert_allclose(h[:3], Kw @ dp, rtol=1e-12)
+    np.testing.assert_allclose(h[3:], 0.5 * np.cross(dp, Kw @ dp), rtol=1e-10, atol=1e-14)
+
+
+def test_elastic_wrench_gradient_is_finite_at_zero_error():
+    R = jnp.array(Rotation.random(random_state=RNG).as_matrix())
+
+    def f(x):
+        return jnp.sum(oi.elastic_wrench(x[:3], R, jnp.zeros(3), R, jnp.eye(3), jnp.eye(3)) ** 2)
+
+    g = jax.grad(f)(jnp.zeros(3))
+    assert np.all(np.isfinite(g))
+    gR = jax.grad(lambda Rd: jnp.sum(oi.elastic_wrench(jnp.zeros(3), R, jnp.zeros(3), Rd,
+                                                       jnp.eye(3), jnp.eye(3))))(R)
+    assert np.all(np.isfinite(gR)) and np.any(gR != 0)
+
+
+# --------------------------------------------------------------------------------------------
+# (4.1) -> (4.2) on a free rigid body simulated by MuJoCo C
+# --------------------------------------------------------------------------------------------
+
+_BODY_XML = """
+<mujoco>
+  <option gravity="0 0 -9.81"/>
+  <worldbody>
+    <body name="obj">
+      <freejoint/>
+      <inertial pos="0 0 0" quat="0.9 0.2 -0.3 0.25" mass="0.95" diaginertia="0.021 0.034 0.047"/>
+    </body>
+  </worldbody>
+</mujoco>
+"""
+
+
+def _ellipsoid_point(u, v, abc=(0.07, 0.05, 0.03)):
+    a, b, c = abc
+    r = np.array([a * np.cos(u) * np.cos(v), b * np.sin(u) * np.cos(v), c * np.sin(v)])
+    n = np.array([np.cos(u) * np.cos(v) / a, np.sin(u) * np.cos(v) / b, np.sin(v) / c])
+    return r, n / np.linalg.norm(n)
+
+
+def test_external_forces_impose_the_impedance_dynamics_4_2_on_a_free_body():
+    m = mujoco.MjModel.from_xml_string(_BODY_XML)
+    d = mujoco.MjData(m)
+    mass = float(m.body_mass[1])
+    Ri = Rotation.from_quat(np.roll(m.body_iquat[1], -1)).as_matrix()
+    I_body = Ri @ np.diag(m.body_inertia[1]) @ Ri.T
+    for trial in range(4):
+        rng = np.random.default_rng(10 + trial)
+        R_o = Rotation.random(random_state=rng).as_matrix()
+        p_o, w_b = rng.normal(size=3) * 0.1, rng.normal(size=3)
+        v_lin = rng.normal(size=3) * 0.2
+        d.qpos[:3], d.qpos[3:7] = p_o, np.roll(Rotation.from_matrix(R_o).as_quat(), 1)
+        d.qvel[:3], d.qvel[3:6] = v_lin, w_b
+        w = R_o @ w_b
+        v_o = np.concatenate([v_lin, w])
+        # nominal (here: exact) object model of (2.65), world frame
+        M_w = R_o @ I_body @ R_o.T
+        B_o = np.block([[mass * np.eye(3), np.zeros((3, 3))], [np.zeros((3, 3)), M_w]])
+        c_o = np.concatenate([np.zeros(3), np.cross(w, M_w @ w)])
+        g_o = np.array([0, 0, mass * 9.81, 0, 0, 0])
+        # desired motion and gains
+        p_od, R_od = p_o + rng.normal(size=3) * 0.02, _rot(rng.normal(size=3), 0.4) @ R_o
+        v_od, vdot_od = rng.normal(size=6), rng.normal(size=6)
+        K_v, K_p, K_o = _spd(6, rng, 4, 120), _spd(3, rng, 100, 3000), _spd(3, rng, 2, 12)
+        # four contacts on an ellipsoid fixed to the object
+        pts = [_ellipsoid_point(u, v) for u, v in rng.uniform(-1.5, 1.5, size=(4, 2)) * 2]
+        r = np.array([R_o @ p for p, _ in pts])
+        normals = np.array([R_o @ n for _, n in pts])
+        G = np.asarray(oi.point_contact_grasp_matrix(jnp.array(r)))
+
+        h_delta = oi.elastic_wrench(*(jnp.array(x) for x in (p_o, R_o, p_od, R_od, K_p, K_o)))
+        wrench = oi.impedance_wrench(*(jnp.array(x) for x in (B_o, c_o, g_o, vdot_od,
+                                                               v_od - v_o)), h_delta,
+                                     jnp.array(K_v))
+        f_cEd = np.asarray(oi.external_forces(jnp.array(G), wrench))
+        f_cId = np.asarray(oi.internal_forces(jnp.array(G), jnp.array(normals), 10.0))
+        h_e = rng.normal(size=6) * [1, 1, 1, 0.1, 0.1, 0.1]
+        for df in (np.zeros(12), rng.normal(size=12)):
+            f_applied = f_cEd - df + f_cId
+            d.xfrc_applied[1] = G @ f_applied - h_e  # wrench at the CoG, world frame, (2.65)
+            mujoco.mj_forward(m, d)
+            vdot_o = np.concatenate([d.qacc[:3], R_o @ d.qacc[3:6]])
+            lhs = B_o @ (vdot_od - vdot_o) + K_v @ (v_od - v_o) + np.asarray(h_delta)
+            np.testing.assert_allclose(lhs, h_e + G @ df, atol=1e-9)
+
+
+def test_grasp_matrix_maps_point_forces_to_the_wrench_about_the_centre_of_gravity():
+    r = RNG.normal(size=(3, 3))
+    f = RNG.normal(size=(3, 3))
+    G = oi.point_contact_grasp_matrix(jnp.array(r))
+    want = np.concatenate([f.sum(0), np.cross(r, f).sum(0)])
+    np.testing.assert_allclose(G @ f.reshape(-1), want, rtol=1e-12)
+    Gp = oi.planar_grasp_matrix(G)
+    fp = f.copy()
+    fp[:, 1] = 0
+    full = np.asarray(G @ fp.reshape(-1))
+    np.testing.assert_allclose(Gp @ fp[:, [0, 2]].reshape(-1), full[[0, 2, 4]], rtol=1e-12)
+
+
+def test_external_forces_reproduce_the_wrench_with_minimum_weighted_norm():
+    r = RNG.normal(size=(4, 3)) * 0.1
+    G = np.asarray(oi.point_contact_grasp_matrix(jnp.array(r)))
+    wrench = RNG.normal(size=6)
+    W = RNG.uniform(0.5, 2.0, 12)
+    f = np.asarray(oi.external_forces(jnp.array(G), jnp.array(wrench), jnp.array(W)))
+    np.testing.assert_allclose(G @ f, wrench, atol=1e-12)
+    # minimum of f^T W f subject to G f = w: f = W^-1 G^T lambda (Lagrange), via scipy-free lstsq
+    lam = np.linalg.lstsq(G @ np.diag(1 / W) @ G.T, wrench, rcond=None)[0]
+    np.testing.assert_allclose(f, np.diag(1 / W) @ G.T @ lam, atol=1e-12)
+
+
+# --------------------------------------------------------------------------------------------
+# internal forces (4.2.1)
+# --------------------------------------------------------------------------------------------
+
+
+def test_internal_forces_exert_no_net_wrench_and_project_the_inward_normals():
+    pts = [_ellipsoid_point(u, v) for u, v in RNG.uniform(-3, 3, size=(4, 2))]
+    r = jnp.array([p for p, _ in pts])
+    n = jnp.array([q for _, q in pts])
+    G = oi.point_contact_grasp_matrix(r)
+    f = np.asarray(oi.internal_forces(G, n, 10.0))
+    np.testing.assert_allclose(G @ f, 0.0, atol=1e-12)
+    # -f_o n - f lies in range(G^T) (orthogonal to the null space): f is the internal force
+    # closest to pushing with f_o along every inward normal
+    resid = -10.0 * np.asarray(n).reshape(-1) - f
+    coef = np.linalg.lstsq(np.asarray(G).T, resid, rcond=None)[0]
+    np.testing.assert_allclose(np.asarray(G).T @ coef, resid, atol=1e-10)
+
+
+def test_internal_forces_squeeze_along_the_normals_at_frictionless_equilibrium():
+    a, b = 0.07, 0.028
+    us = np.array([0.0, np.pi / 2, np.pi, 3 * np.pi / 2]) + 0.0
+    r = np.stack([a * np.cos(us), np.zeros(4), b * np.sin(us)], axis=1)
+    n = np.stack([b * np.cos(us), np.zeros(4), a * np.sin(us)], axis=1)
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    G = oi.planar_grasp_matrix(oi.point_contact_grasp_matrix(jnp.array(r)))
+    f = oi.internal_forces(G, jnp.array(n[:, [0, 2]]), 10.0)
+    np.testing.assert_allclose(f, -10.0 * n[:, [0, 2]].reshape(-1), atol=1e-12)
+
+
+# --------------------------------------------------------------------------------------------
+# grasp cost (4.8) and virtual forces (4.3)-(4.4)
+# --------------------------------------------------------------------------------------------
+
+A_ELL, B_ELL = 0.07, 0.028
+
+
+def _ellipse(xi):
+    u = xi[0]
+    r = jnp.stack([A_ELL * jnp.cos(u), 0.0 * u, B_ELL * jnp.sin(u)])
+    n = jnp.stack([B_ELL * jnp.cos(u), 0.0 * u, A_ELL * jnp.sin(u)])
+    return r, n / jnp.linalg.norm(n)
+
+
+def _ellipsoid(xi, abc=(0.07, 0.05, 0.03)):
+    a, b, c = abc
+    u, v = xi[0], xi[1]
+    r = jnp.stack([a * jnp.cos(u) * jnp.cos(v), b * jnp.sin(u) * jnp.cos(v), c * jnp.sin(v)])
+    n = jnp.stack([jnp.cos(u) * jnp.cos(v) / a, jnp.sin(u) * jnp.cos(v) / b, jnp.sin(v) / c])
+    return r, n / jnp.linalg.norm(n)
+
+
+def _sphere(xi):
+    return _ellipsoid(xi, (0.05, 0.05, 0.05))
+
+
+def test_grasp_cost_matches_the_residual_formula_and_vanishes_at_equilibrium():
+    r, n = jax.vmap(_ellipsoid)(jnp.array(RNG.uniform(-3, 3, size=(4, 2))))
+    r, n = np.asarray(r), np.asarray(n)
+    rho_f = np.sum(n.sum(0) ** 2)
+    rho_m = np.sum(np.cross(r, n).sum(0) ** 2)
+    want = np.exp(0.5 * rho_f + 0.5 * rho_m / np.sum(r**2)) - 1
+    np.testing.assert_allclose(oi.grasp_cost(jnp.array(r), jnp.array(n)), want, rtol=1e-12)
+    assert want > 1e-3
+    xi_opt = jnp.array([[0.0], [np.pi / 2], [np.pi], [3 * np.pi / 2]])
+    r0, n0 = jax.vmap(_ellipse)(xi_opt)
+    assert abs(float(oi.grasp_cost(r0, n0))) < 1e-14
+
+
+def _fd_grad(fun, x, h=1e-6):
+    g = np.zeros_like(x)
+    for idx in np.ndindex(x.shape):
+        e = np.zeros_like(x)
+        e[idx] = h
+        g[idx] = (fun(x + e) - fun(x - e)) / (2 * h)
+    return g
+
+
+@pytest.mark.parametrize("surface,k", [(_ellipse, 1), (_ellipsoid, 2), (_sphere, 2)],
+                         ids=["ellipse", "ellipsoid", "sphere"])
+def test_virtual_forces_are_tangent_and_equal_minus_the_surface_gradient(surface, k):
+    xi = RNG.uniform(-1.2, 1.2, size=(4, k)) + np.arange(4)[:, None] * 1.4
+    f, U = jax.jit(lambda x: oi.virtual_forces(surface, x))(jnp.array(xi))
+    f = np.asarray(f)
+    r, n = jax.vmap(surface)(jnp.array(xi))
+    assert float(U) > 1e-4 and np.linalg.norm(f) > 1e-3
+    # tangent to the surface at every contact
+    np.testing.assert_allclose(np.sum(f * np.asarray(n), axis=1), 0.0, atol=1e-12)
+    # directional derivatives of U along the surface: dU/dxi_j = T_j^T nabla_r U_j, from
+    # central finite differences of U(xi)
+    U_of = lambda x: float(oi.grasp_cost(*jax.vmap(surface)(jnp.array(x))))  # noqa: E731
+    dU = _fd_grad(U_of, xi)
+    T = np.asarray(jax.vmap(jax.jacfwd(lambda x: surface(x)[0]))(jnp.array(xi)))  # (N, 3, k)
+    np.testing.assert_allclose(np.einsum("nik,ni->nk", T, -f), dU, rtol=1e-6, atol=1e-9)
+    if surface is not _ellipsoid:  # orthogonal charts: (4.4) as printed
+        h = np.linalg.norm(T, axis=1)  # (N, k)
+        hat = T / h[:, None, :]
+        printed = np.einsum("nk,nik->ni", dU / h, hat)
+        np.testing.assert_allclose(-f, printed, rtol=1e-6, atol=1e-9)
+
+
+def test_virtual_forces_vanish_at_the_optimal_grasp():
+    xi_opt = jnp.array([[0.0], [np.pi / 2], [np.pi], [3 * np.pi / 2]])
+    f, U = oi.virtual_forces(_ellipse, xi_opt)
+    np.testing.assert_allclose(f, 0.0, atol=1e-12)
+    assert abs(float(U)) < 1e-14
+
+
+# --------------------------------------------------------------------------------------------
+# direct force control (4.5)-(4.7) on small analytic arms
+# --------------------------------------------------------------------------------------------
+
+L1, L2, LC1, LC2, M1, M2, I1, I2, G0 = 0.3, 0.25, 0.15, 0.12, 1.2, 0.8, 0.01, 0.006, 9.81
+
+
+def _tip(q):
+    return jnp.stack([L1 * jnp.cos(q[0]) + L2 * jnp.cos(q[0] + q[1]),
+                      L1 * jnp.sin(q[0]) + L2 * jnp.sin(q[0] + q[1])])
+
+
+def _jac2(q):
+    s1, c1 = np.sin(q[0]), np.cos(q[0])
+    s12, c12 = np.sin(q[0] + q[1]), np.cos(q[0] + q[1])
+    return np.array([[-L1 * s1 - L2 * s12, -L2 * s12], [L1 * c1 + L2 * c12, L2 * c12]])
+
+
+def _jdot_qdot2(q, qd):
+    w1, w12 = qd[0], qd[0] + qd[1]
+    c1, s1 = np.cos(q[0]), np.sin(q[0])
+    c12, s12 = np.cos(q[0] + q[1]), np.sin(q[0] + q[1])
+    return np.array([-L1 * c1 * w1**2 - L2 * c12 * w12**2, -L1 * s1 * w1**2 - L2 * s12 * w12**2])
+
+
+def _model2(q, qd):
+    """Closed-form B(q), C(q, qdot) qdot, g(q) of a planar 2R arm (gravity along -y)."""
+    c2, s2 = np.cos(q[1]), np.sin(q[1])
+    b11 = M1 * LC1**2 + I1 + M2 * (L1**2 + LC2**2 + 2 * L1 * LC2 * c2) + I2
+    b12 = M2 * (LC2**2 + L1 * LC2 * c2) + I2
+    B = np.array([[b11, b12], [b12, M2 * LC2**2 + I2]])
+    h = M2 * L1 * LC2 * s2
+    c = np.array([-h * (2 * qd[0] * qd[1] + qd[1] ** 2), h * qd[0] ** 2])
+    c1, c12 = np.cos(q[0]), np.cos(q[0] + q[1])
+    g = np.array([(M1 * LC1 + M2 * L1) * G0 * c1 + M2 * LC2 * G0 * c12, M2 * LC2 * G0 * c12])
+    return B, c, g
+
+
+def test_jacobian_rate_term_matches_the_closed_form():
+    q, qd = RNG.normal(size=2), RNG.normal(size=2)
+    jac = jax.jacfwd(_tip)
+    np.testing.assert_allclose(jac(jnp.array(q)), _jac2(q), rtol=1e-12)
+    got = oi.jacobian_rate_term(jac, jnp.array(q), jnp.array(qd))
+    np.testing.assert_allclose(got, _jdot_qdot2(q, qd), rtol=1e-11, atol=1e-13)
+
+
+def test_direct_force_law_closes_the_loop_to_the_fingertip_impedance_b8():
+    M_d, K_d, K_pf = np.array([1.0, 1.5]), np.array([900.0, 700.0]), np.array([800.0, 600.0])
+    k_fc, k_fn = 30.0, 25.0
+    for _ in range(5):
+        q, qd = RNG.uniform(0.3, 1.2, size=2), RNG.normal(size=2)
+        J, Jdq = _jac2(q), _jdot_qdot2(q, qd)
+        B, c, g = _model2(q, qd)
+        th = RNG.uniform(0, 2 * np.pi)
+        nrm = np.array([[np.cos(th), np.sin(th)]])
+        tan = np.array([[-np.sin(th), np.cos(th)]]) * RNG.normal()
+        f_cd, f_c = RNG.normal(size=2) * 5, RNG.normal(size=2) * 5
+        p_fc = oi.force_error_term(jnp.array(nrm), jnp.array(f_cd), jnp.array(f_c), k_fc)
+        np.testing.assert_allclose(p_fc, k_fc * nrm[0] * (nrm[0] @ (f_cd - f_c)), rtol=1e-12)
+        p_fn = oi.virtual_force_term(jnp.array(tan), k_fn)
+        jac = jax.jacfwd(_tip)
+        Jdq_jvp = oi.jacobian_rate_term(jac, jnp.array(q), jnp.array(qd))
+        y = oi.direct_force_acceleration(jnp.array(J), Jdq_jvp, jnp.array(qd), p_fc + p_fn,
+                                         jnp.array(M_d), jnp.array(K_d), jnp.array(K_pf))
+        tau = oi.direct_force_torques(*(jnp.array(x) for x in (B, c, g)), y, jnp.array(J),
+                                      jnp.array(f_c))
+        # plant (2.39) with the exact model: B qddot + C qdot + g = tau - J^T h_c
+        qdd = np.linalg.solve(B, np.asarray(tau) - c - g - J.T @ f_c)
+        pd, pdd = J @ qd, J @ qdd + Jdq
+        np.testing.assert_allclose(M_d * pdd + K_d * pd,
+                                   K_pf * np.asarray(p_fc + p_fn), rtol=1e-9, atol=1e-8)
+
+
+LR = np.array([0.3, 0.25, 0.2])
+
+
+def _tip3(q):
+    a = jnp.cumsum(q)
+    return jnp.stack([jnp.sum(LR * jnp.cos(a)), jnp.sum(LR * jnp.sin(a))])
+
+
+def test_null_space_damping_of_4_7_leaves_the_task_acceleration_unchanged():
+    jac = jax.jacfwd(_tip3)
+    q, qd = RNG.uniform(0.2, 1.0, size=3), RNG.normal(size=3)
+    J = np.asarray(jac(jnp.array(q)))
+    h = 1e-6
+    Jdq_fd = (np.asarray(jac(jnp.array(q + h * qd))) - np.asarray(jac(jnp.array(q - h * qd)))
+              ) / (2 * h) @ qd
+    Jdq = oi.jacobian_rate_term(jac, jnp.array(q), jnp.array(qd))
+    np.testing.assert_allclose(Jdq, Jdq_fd, rtol=1e-6)
+    p_f, M_d, K_d, K_pf = RNG.normal(size=2), jnp.ones(2), 900.0, 800.0
+    args = (jnp.array(J), Jdq, jnp.array(qd), jnp.array(p_f), M_d, K_d, K_pf)
+    y0 = np.asarray(oi.direct_force_acceleration(*args, K_q0=0.0))
+    y1 = np.asarray(oi.direct_force_acceleration(*args, K_q0=jnp.array([20.0, 5.0, 40.0])))
+    # the task acceleration pddot = J y + Jdot qdot is the fingertip impedance in both cases
+    want = (K_pf * p_f - K_d * (J @ qd)) / 1.0
+    for y in (y0, y1):
+        np.testing.assert_allclose(J @ y + np.asarray(Jdq), want, rtol=1e-10, atol=1e-8)
+    # minimum-norm solution without damping (numpy pinv), and a real null-space motion with it
+    np.testing.assert_allclose(y0, np.linalg.pinv(J) @ (want - np.asarray(Jdq)), rtol=1e-10)
+    N = np.eye(3) - np.linalg.pinv(J) @ J
+    np.testing.assert_allclose(y1 - y0, -N @ (np.array([20.0, 5.0, 40.0]) * qd), atol=1e-10)
+    assert np.linalg.norm(y1 - y0) > 1e-3
+
+
+def test_damped_law_has_a_finite_gradient_at_a_singular_arm():
+    jac = jax.jacfwd(_tip3)
+    q = jnp.zeros(3)  # fully stretched: rank 1
+
+    def f(qd):
+        return jnp.sum(oi.direct_force_acceleration(jac(q), jnp.zeros(2), qd, jnp.ones(2), 1.0,
+                                                    900.0, 800.0, K_q0=10.0, damping=1e-2))
+
+    g = jax.grad(f)(jnp.array([0.1, -0.2, 0.3]))
+    assert np.all(np.isfinite(g)) and np.any(g != 0)
+
+
+# --------------------------------------------------------------------------------------------
+# the whole law: gains, gradients, input errors
+# --------------------------------------------------------------------------------------------
+
+
+def _planar_scene(rng, n=14):
+    """Random but consistent arrays of a planar 4-finger grasp of the 4.2 ellipse (world x-z)."""
+    th = 0.2
+    R_o = _rot([0, 1, 0], th)
+    us = np.array([0.3, 1.9, 3.4, 4.8])
+    r = np.stack([A_ELL * np.cos(us), 0 * us, B_ELL * np.sin(us)], 1) @ R_o.T
+    nrm = np.stack([B_ELL * np.cos(us), 0 * us, A_ELL * np.sin(us)], 1) @ R_o.T
+    nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
+    f_c = -8 * nrm + rng.normal(size=(4, 3)) * [1, 0, 1]
+    f_nab = np.cross(nrm, [0, 1, 0]) * rng.normal(size=(4, 1))
+    obj = oi.ObjectTerms(p_o=jnp.array([0.01, 0, 0.15]), R_o=jnp.array(R_o),
+                         v_o=jnp.array([0.02, 0, -0.01, 0, 0.05, 0]),
+                         B_o=jnp.diag(jnp.array([0.95, 0.95, 0.95, 9.5, 9.5, 9.5])),
+                         c_o=jnp.zeros(6), g_o=jnp.array([0, 0, 0.95 * 9.81, 0, 0, 0]))
+    tgt = oi.ObjectTarget(p_od=jnp.array([0.0, 0, 0.152]), R_od=jnp.array(_rot([0, 1, 0], 0.15)),
+                          v_od=jnp.array([0.03, 0, 0.02, 0, -0.04, 0]),
+                          vdot_od=jnp.array([0.1, 0, 0.2, 0, 0.3, 0]))
+    con = oi.ContactTerms(r=jnp.array(r), normals=jnp.array(nrm), f_c=jnp.array(f_c),
+                          f_nabla=jnp.array(f_nab))
+    J = rng.normal(size=(12, n)) * 0.2
+    J[1::3] = 0.0  # a planar arm has no y motion
+    Bm = _spd(n, rng, 0.01, 1.0)
+    fin = oi.FingerTerms(qdot=jnp.array(rng.normal(size=n)), J_p=jnp.array(J),
+                         Jdot_qdot=jnp.array(rng.normal(size=12)), B=jnp.array(Bm),
+                         c=jnp.array(rng.normal(size=n)), g=jnp.array(rng.normal(size=n)),
+                         J_c=jnp.array(J))
+    return obj, tgt, con, fin
+
+
+def test_control_law_assembles_the_pieces_into_the_thesis_forces():
+    obj, tgt, con, fin = _planar_scene(np.random.default_rng(1))
+    tau, info = oi.control_law(oi.default_gains(), obj, tgt, con, fin, planar=True)
+    G = np.asarray(oi.planar_grasp_matrix(oi.point_contact_grasp_matrix(con.r)))
+    np.testing.assert_allclose(G @ np.asarray(info["f_cEd"]), info["wrench"], atol=1e-10)
+    np.testing.assert_allclose(G @ np.asarray(info["f_cId"]), 0.0, atol=1e-10)
+    # planar rows of the object wrench: K_v acts on (x, z, theta_y) of the velocity error
+    dv = np.asarray(tgt.v_od - obj.v_o)[[0, 2, 4]]
+    w = (np.asarray(obj.g_o)[[0, 2, 4]] + np.asarray(obj.B_o)[np.ix_([0, 2, 4], [0, 2, 4])]
+         @ np.asarray(tgt.vdot_od)[[0, 2, 4]] + np.array([120, 120, 4.0]) * dv
+         + np.asarray(info["h_delta"]))
+    np.testing.assert_allclose(info["wrench"], w, rtol=1e-12)
+    # planar h_Delta: K_p dp in x-z (equal isotropic stiffness), k_o sin(dtheta) about y
+    dp = np.asarray(tgt.p_od - obj.p_o)[[0, 2]]
+    np.testing.assert_allclose(info["h_delta"][:2], 3e3 * dp, rtol=1e-12)
+    np.testing.assert_allclose(info["h_delta"][2], 12 * np.sin(0.15 - 0.2), rtol=1e-12)
+    assert tau.shape == (14,) and np.all(np.isfinite(tau))
+
+
+def test_gradients_of_the_torques_wrt_every_gain_are_finite_nonzero_and_match_fd():
+    obj, tgt, con, fin = _planar_scene(np.random.default_rng(2))
+    params = oi.gains_to_params(oi.default_gains())
+    wts = jnp.array(np.random.default_rng(3).normal(size=14))
+
+    @jax.jit
+    def loss(p):
+        tau, _ = oi.control_law(oi.params_to_gains(p), obj, tgt, con, fin, planar=True)
+        return jnp.dot(wts, tau)
+
+    grads = jax.grad(loss)(params)
+    for name, gr in grads._asdict().items():
+        gr = np.asarray(gr)
+        assert np.all(np.isfinite(gr)), name
+        assert np.all(np.abs(gr) > 1e-9), f"{name}: {gr}"
+    # central finite differences in log-gain space, one entry per gain
+    for name in oi.Gains._fields:
+        leaf = getattr(params, name)
+        e = jnp.zeros_like(leaf).reshape(-1).at[0].set(1e-6).reshape(leaf.shape)
+        fd = (loss(params._replace(**{name: leaf + e})) -
+              loss(params._replace(**{name: leaf - e}))) / 2e-6
+        ad = np.asarray(getattr(grads, name)).reshape(-1)[0]
+        np.testing.assert_allclose(ad, fd, rtol=1e-5, atol=1e-6, err_msg=name)
+
+
+def test_positivity_transform_round_trips_and_keeps_gains_positive():
+    g = oi.default_gains()
+    p = oi.gains_to_params(g)
+    back = oi.params_to_gains(p)
+    for a, b in zip(jax.tree.leaves(g), jax.tree.leaves(back), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-6)
+    assert all(np.all(np.asarray(x) > 0)
+               for x in jax.tree.leaves(oi.params_to_gains(jax.tree.map(lambda x: x - 50, p))))
+
+
+def test_raises_if_the_fingertip_jacobian_has_more_rows_than_joints():
+    with pytest.raises(InputError, match="more task rows"):
+        oi.direct_force_acceleration(jnp.ones((4, 3)), jnp.zeros(4), jnp.zeros(3), jnp.zeros(4),
+                                     1.0, 1.0, 1.0)
+
+
+def test_raises_if_a_diagonal_gain_has_the_wrong_length():
+    with pytest.raises(InputError, match="diagonal gain"):
+        oi.direct_force_acceleration(jnp.eye(2), jnp.zeros(2), jnp.zeros(2), jnp.zeros(2),
+                                     jnp.ones(3), 1.0, 1.0)
+
+
+def test_raises_if_null_space_damping_is_given_for_a_square_jacobian():
+    with pytest.raises(InputError, match="redundant"):
+        oi.direct_force_acceleration(jnp.eye(2), jnp.zeros(2), jnp.zeros(2), jnp.zeros(2),
+                                     1.0, 1.0, 1.0, K_q0=1.0)
+
+
+def test_raises_if_normals_do_not_match_the_grasp_matrix():
+    G = oi.point_contact_grasp_matrix(jnp.ones((4, 3)))
+    with pytest.raises(InputError, match="columns of G"):
+        oi.internal_forces(G, jnp.ones((3, 3)), 10.0)
+    with pytest.raises(InputError, match=r"\(N, 3\)"):
+        oi.grasp_cost(jnp.ones((4, 2)), jnp.ones((4, 2)))
