@@ -1,0 +1,77 @@
+"""Chapter 3 motion planner (layer 5): CLIK on extended fingers with task priority, constraint
+costs, a task-sequencing supervisor with smooth gains, and the tasks of the 3.2 case study."""
+
+from armhand_jax.planner.clik import (
+    PlannedVelocity,
+    Projection,
+    augmented_projection,
+    clik_reference,
+    clik_velocity,
+    constraint_term,
+    euler_zyx_gamma,
+    null_projector,
+    object_pose_error,
+    planned_velocity,
+    weighted_pinv,
+    whole_system_weights,
+)
+from armhand_jax.planner.plan import (
+    MainTask,
+    PlannerModel,
+    PlannerOutput,
+    PlannerParams,
+    PlannerState,
+    cost_sigma,
+    plan,
+    planner_init,
+    planner_step,
+)
+from armhand_jax.planner.supervisor import (
+    SupervisorInfo,
+    SupervisorParams,
+    SupervisorState,
+    at_or_above,
+    at_or_below,
+    compatibility_metrics,
+    predict_configuration,
+    reinsertion_configurations,
+    rho_step,
+    select_max,
+    supervisor_init,
+    supervisor_params,
+    supervisor_update,
+)
+from armhand_jax.planner.tasks import (
+    all_pairs,
+    collision_cost,
+    constraint_cost,
+    contact_coordinates,
+    dead_zone,
+    finger_distances,
+    force_residual_task,
+    frictionless_residuals,
+    joint_limit_cost,
+    manipulability,
+    manipulability_index_sets,
+    manipulability_task,
+    moment_residual_task,
+    simplified_manipulability,
+    simplified_manipulability_task,
+    symmetric_grasp_task,
+    task_jacobian,
+)
+
+__all__ = [
+    "MainTask", "PlannedVelocity", "PlannerModel", "PlannerOutput", "PlannerParams",
+    "PlannerState", "Projection", "SupervisorInfo", "SupervisorParams", "SupervisorState",
+    "all_pairs", "at_or_above", "at_or_below", "augmented_projection", "clik_reference",
+    "clik_velocity", "collision_cost", "compatibility_metrics", "constraint_cost",
+    "constraint_term", "contact_coordinates", "cost_sigma", "dead_zone", "euler_zyx_gamma",
+    "finger_distances", "force_residual_task", "frictionless_residuals", "joint_limit_cost",
+    "manipulability", "manipulability_index_sets", "manipulability_task", "moment_residual_task",
+    "null_projector", "object_pose_error", "plan", "planned_velocity", "planner_init",
+    "planner_step", "predict_configuration", "reinsertion_configurations", "rho_step",
+    "select_max", "simplified_manipulability", "simplified_manipulability_task",
+    "supervisor_init", "supervisor_params", "supervisor_update", "symmetric_grasp_task",
+    "task_jacobian", "weighted_pinv", "whole_system_weights",
+]
