@@ -15,7 +15,9 @@ computed with the current rho:
 
 1. lower layer: predict ``q^(k+1) = q~_d(k) + T qdot~_d(k)`` (3.11); if
    ``C_Sigma(q^) >= C_high`` (3.12), remove the active task with the largest
-   ``M_h = ||grad C_Sigma J_th^+||`` (3.14);
+   ``M_h = ||grad C_Sigma J_th^+||`` (3.14); a task whose metric is (numerically) zero is
+   annihilating with the constraints (3.13) and is kept, since removing it frees nothing
+   (in the thesis's Fig. 3.4 the task that never affects the constraints is never removed);
 2. upper layer (only in steps where nothing was removed): every task out of the stack with
    ``C_Sigma(q~_d + s J_th^+ e_th) <= C_low`` (3.15)-(3.16) is pushed back, keeping its priority
    (s = 1 as printed; ``reinsert_step`` scales it);
@@ -45,6 +47,7 @@ class SupervisorParams(NamedTuple):
     cost_low: Array  # C-underbar of (3.16): reinsert when the predicted C_Sigma is at most this
     mu: Array  # 1/time constant of the smooth gains (3.17)-(3.18), 1/s
     reinsert_step: Array  # scale s of J_th^+ e_th in the reinsertion prediction (3.15); 1 printed
+    metric_min: Array  # tasks with M_h <= metric_min (annihilating, (3.13)) are never removed
 
 
 class SupervisorState(NamedTuple):
@@ -67,7 +70,11 @@ class SupervisorInfo(NamedTuple):
 
 
 def supervisor_params(
-    cost_high: float, cost_low: float, mu: float, reinsert_step: float = 1.0
+    cost_high: float,
+    cost_low: float,
+    mu: float,
+    reinsert_step: float = 1.0,
+    metric_min: float = 1e-9,
 ) -> SupervisorParams:
     """Build :class:`SupervisorParams` from numbers, checking ``0 <= cost_low < cost_high``."""
     if not (cost_low < cost_high):
@@ -78,7 +85,7 @@ def supervisor_params(
     if mu <= 0 or reinsert_step <= 0:
         raise InputError(f"mu ({mu}) and reinsert_step ({reinsert_step}) must be positive")
     f = lambda x: jnp.asarray(x, dtype=float)
-    return SupervisorParams(f(cost_high), f(cost_low), f(mu), f(reinsert_step))
+    return SupervisorParams(f(cost_high), f(cost_low), f(mu), f(reinsert_step), f(metric_min))
 
 
 def supervisor_init(m: int, active: Sequence[bool] | Array | None = None) -> SupervisorState:
@@ -164,7 +171,8 @@ def supervisor_update(
     c_pred = cost_fn(predict_configuration(q_d, qdot_d, dt))
     remove = at_or_above(c_pred, params.cost_high)
     metrics = compatibility_metrics(grad_cost, task_pinvs)
-    removed = remove * select_max(metrics, state.active)
+    eligible = state.active * (1.0 - at_or_below(metrics, params.metric_min))
+    removed = remove * select_max(metrics, eligible)
     # upper layer: reinsertion (3.15)-(3.16), only where nothing was removed this step
     q_hat = reinsertion_configurations(q_d, task_pinvs, task_errors, params.reinsert_step)
     c_re = jax.vmap(cost_fn)(q_hat) if m else jnp.zeros((0,), dtype=q_d.dtype)
