@@ -1,0 +1,249 @@
+"""Tests of the chapter 5 wrist impedance filter (5.2), its axis selection, the contact-force
+estimates (5.4)-(5.5) and the planned fifth-order trajectory.
+
+References: closed-form step responses of a mass-spring-damper, scipy's ODE solver for the
+nonlinear rotational spring, numpy's pseudo-inverse, finite differences.
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import scipy.integrate
+
+from armhand_jax.control import wrist_impedance as wi
+from armhand_jax.errors import InputError
+from armhand_jax.spatial import axis_angle_to_quat, mat_to_quat, quat_to_mat, skew
+
+GAINS = wi.ImpedanceGains(
+    M_d=jnp.array([2.0, 3.0, 1.5, 0.05, 0.06, 0.04]),
+    K_d=jnp.array([40.0, 20.0, 60.0, 0.3, 0.5, 0.2]),
+    K_p=jnp.array([400.0, 800.0, 300.0]),
+    K_o=jnp.array([2.0, 3.0, 1.5]),
+)
+R0 = np.asarray(quat_to_mat(axis_angle_to_quat(jnp.array([0.3, -0.4, 0.5]))))
+TARGET = wi.WristTarget(p=jnp.array([0.4, -0.1, 0.6]), quat=mat_to_quat(jnp.asarray(R0)),
+                        v=jnp.zeros(6), vdot=jnp.zeros(6))
+
+
+def _run(gains, target, h, dt, steps):
+    def body(ref, _):
+        ref, vdot = wi.impedance_step(gains, target, ref, h, dt)
+        return ref, (ref.p, ref.quat)
+
+    return jax.lax.scan(body, wi.reference_from_target(target), None, length=steps)
+
+
+_run_jit = jax.jit(_run, static_argnums=(3, 4))
+
+
+def _msd_step(m, d, k, F, t):
+    """Closed-form response x(t) of m x'' + d x' + k x = F from rest."""
+    wn = np.sqrt(k / m)
+    z = d / (2 * np.sqrt(k * m))
+    if z < 1 - 1e-9:
+        wd = wn * np.sqrt(1 - z * z)
+        return F / k * (1 - np.exp(-z * wn * t) * (np.cos(wd * t) + z / np.sqrt(1 - z * z)
+                                                    * np.sin(wd * t)))
+    if z > 1 + 1e-9:
+        r1, r2 = wn * (-z + np.sqrt(z * z - 1)), wn * (-z - np.sqrt(z * z - 1))
+        return F / k * (1 + (r2 * np.exp(r1 * t) - r1 * np.exp(r2 * t)) / (r1 - r2))
+    return F / k * (1 - (1 + wn * t) * np.exp(-wn * t))
+
+
+def test_filter_step_force_response_matches_the_mass_spring_damper_closed_form():
+    # The stiffness acts in the wrist frame R0, mass and damping are isotropic (M_d, K_d are
+    # diagonal in the base frame): along wrist axis 0 the response is under-damped, along 1
+    # over-damped, along 2 critically damped (d = 2 sqrt(k m)).
+    d = 2 * np.sqrt(400.0 * 2.0)
+    gains = GAINS._replace(M_d=jnp.array([2.0, 2, 2, 0.05, 0.05, 0.05]),
+                           K_d=jnp.array([d, d, d, 0.3, 0.3, 0.3]),
+                           K_p=jnp.array([1600.0, 200.0, 400.0]))
+    dt, steps = 1e-4, 20000
+    t = dt * np.arange(1, steps + 1)
+    F = 12.0
+    for i in range(3):
+        push = F * R0[:, i]  # the environment pushes the held object along wrist axis i
+        h = jnp.concatenate([-jnp.asarray(push), jnp.zeros(3)])  # what the object exerts on it
+        _, (p, quat) = _run_jit(gains, TARGET, h, dt, steps)
+        e = (np.asarray(p) - np.asarray(TARGET.p)) @ R0  # displacement in wrist axes
+        ref = _msd_step(float(gains.M_d[i]), float(gains.K_d[i]), float(gains.K_p[i]), F, t)
+        np.testing.assert_allclose(e[:, i], ref, atol=2e-3 * F / float(gains.K_p[i]))
+        others = np.delete(e, i, axis=1)
+        assert np.max(np.abs(others)) < 1e-12
+        # Compliance: the steady displacement is K^-1 F along the push; orientation unchanged.
+        np.testing.assert_allclose(e[-1, i], F / float(gains.K_p[i]), rtol=1e-3)
+        np.testing.assert_allclose(np.asarray(quat[-1]), np.asarray(TARGET.quat), atol=1e-12)
+
+
+def test_filter_step_torque_response_follows_the_rotational_spring_ode():
+    # About wrist z (a principal axis of K_o): M th'' + D th' + k sin(th) = tau (K'_o exact).
+    a = R0[:, 2]
+    tau = 0.9  # N m, a large rotation (0.6 rad), so sin(th) differs from th
+    h = jnp.concatenate([jnp.zeros(3), -tau * jnp.asarray(a)])
+    dt, steps = 1e-4, 30000
+    gains = GAINS._replace(M_d=GAINS.M_d.at[3:].set(0.04), K_d=GAINS.K_d.at[3:].set(0.2))
+    _, (p, quat) = _run_jit(gains, TARGET, h, dt, steps)
+    quat = np.asarray(quat)
+    # rotation angle of the reference relative to the target about a (world frame)
+    rel = [np.asarray(quat_to_mat(jnp.asarray(q))) @ R0.T for q in quat[::300]]
+    th = np.array([np.arctan2(a @ np.array([r[2, 1] - r[1, 2], r[0, 2] - r[2, 0],
+                                            r[1, 0] - r[0, 1]]) / 2, (np.trace(r) - 1) / 2)
+                   for r in rel])
+    m, d, k = 0.04, 0.2, float(GAINS.K_o[2])
+    t = dt * np.arange(1, steps + 1)[::300]
+    sol = scipy.integrate.solve_ivp(lambda _, y: [y[1], (tau - d * y[1] - k * np.sin(y[0])) / m],
+                                    (0, t[-1]), [0.0, 0.0], t_eval=t, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(th, sol.y[0], atol=5e-3 * np.arcsin(tau / k))
+    np.testing.assert_allclose(th[-1], np.arcsin(tau / k), rtol=2e-3)
+    assert np.max(np.abs(np.asarray(p) - np.asarray(TARGET.p))) < 1e-12
+
+
+def test_filter_tracks_the_planned_trajectory_exactly_without_interaction():
+    p1 = TARGET.p + jnp.array([0.3, 0.0, -0.5])
+    q1 = mat_to_quat(quat_to_mat(axis_angle_to_quat(jnp.array([0.0, 0.0, 0.4]))) @ R0)
+    dt, steps = 2e-3, 1500
+
+    def body(ref, k):
+        tg = wi.quintic_pose(k * dt, 0.5, 2.0, TARGET.p, TARGET.quat, p1, q1)
+        ref, _ = wi.impedance_step(GAINS, tg, ref, jnp.zeros(6), dt)
+        tg1 = wi.quintic_pose((k + 1) * dt, 0.5, 2.0, TARGET.p, TARGET.quat, p1, q1)
+        return ref, (jnp.linalg.norm(ref.p - tg1.p), jnp.linalg.norm(ref.quat - tg1.quat))
+
+    _, (ep, eq) = jax.jit(lambda: jax.lax.scan(body, wi.reference_from_target(TARGET),
+                                               jnp.arange(steps)))()
+    # Without interaction the reference equals the plan up to the integration error.
+    assert float(jnp.max(ep)) < 2e-4 and float(jnp.max(eq)) < 2e-4
+
+
+def test_masked_axes_stay_stiff_along_base_y():
+    mask = jnp.array([1.0, 0, 1, 1, 0, 1])  # the 5.2 experiment: no compliance along/about y
+    push = jnp.array([5.0, 7.0, -3.0, 0.1, 0.2, -0.1])
+    h = wi.interaction_wrench(h_a=jnp.zeros(6) + push, h_comp=jnp.zeros(6), mask=mask)
+    np.testing.assert_array_equal(np.asarray(h), -np.asarray(push) * np.asarray(mask))
+    target = TARGET._replace(quat=jnp.array([1.0, 0, 0, 0]))
+    # A force along x and y: only x complies.
+    hf = wi.interaction_wrench(jnp.array([5.0, 7.0, 0, 0, 0, 0]), jnp.zeros(6), mask)
+    _, (p, quat) = _run_jit(GAINS, target, hf, 1e-3, 3000)
+    assert abs(float(p[-1, 1] - target.p[1])) < 1e-12  # y untouched
+    # h_a - h_comp = +5 x: the environment pushes the object along +x, the wrist yields +x.
+    np.testing.assert_allclose(float(p[-1, 0] - target.p[0]), 5.0 / 400.0, rtol=1e-3)
+    # A moment about x and y: the reference turns about x only.
+    hm = wi.interaction_wrench(jnp.array([0, 0, 0, 0.1, 0.2, 0.0]), jnp.zeros(6), mask)
+    _, (p, quat) = _run_jit(GAINS, target, hm, 1e-3, 3000)
+    assert abs(float(quat[-1, 1])) > 1e-2 and np.max(np.abs(np.asarray(quat[:, 2:]))) < 1e-12
+    # In a rotated frame: the frame's y component is removed, the rest kept.
+    hr = wi.select_axes(push, mask, jnp.asarray(R0))
+    local = np.concatenate([R0.T @ np.asarray(hr[:3]), R0.T @ np.asarray(hr[3:])])
+    expect = np.concatenate([R0.T @ np.asarray(push[:3]), R0.T @ np.asarray(push[3:])]) * mask
+    np.testing.assert_allclose(local, expect, atol=1e-12)
+    with pytest.raises(InputError, match=r"\(6,\)"):
+        wi.select_axes(push, jnp.ones(3))
+
+
+def test_steady_displacement_gradient_matches_the_analytic_compliance():
+    F = 12.0
+    h = jnp.concatenate([-F * jnp.asarray(R0[:, 0]), jnp.zeros(3)])
+
+    def final_disp(k):
+        g = GAINS._replace(K_p=GAINS.K_p.at[0].set(k))
+        ref, _ = _run(g, TARGET, h, 1e-3, 3000)
+        return jnp.dot(ref.p - TARGET.p, jnp.asarray(R0[:, 0]))
+
+    k = 400.0
+    np.testing.assert_allclose(float(final_disp(k)), F / k, rtol=1e-4)
+    np.testing.assert_allclose(float(jax.grad(final_disp)(k)), -F / k**2, rtol=1e-3)
+
+
+def test_filter_gradient_is_finite_at_zero_pose_error():
+    ref0 = wi.reference_from_target(TARGET)
+
+    def f(p):
+        return jnp.sum(wi.impedance_acceleration(GAINS, TARGET, ref0._replace(p=p),
+                                                 jnp.zeros(6)) ** 2)
+
+    g = jax.grad(f)(TARGET.p)
+    assert np.all(np.isfinite(np.asarray(g)))
+    gq = jax.grad(lambda q: jnp.sum(wi.impedance_acceleration(
+        GAINS, TARGET, ref0._replace(quat=q), jnp.ones(6))))(TARGET.quat)
+    assert np.all(np.isfinite(np.asarray(gq)))
+
+
+def test_shift_wrench_moves_the_moment_point():
+    h = jnp.array([1.0, 2.0, 3.0, 0.1, 0.2, 0.3])
+    a, b = jnp.array([0.1, 0.0, 0.2]), jnp.array([-0.3, 0.4, 0.0])
+    out = np.asarray(wi.shift_wrench(h, a, b))
+    # moment about b of the force applied at a plus the free moment
+    np.testing.assert_allclose(out[3:], np.asarray(h[3:]) + np.cross(a - b, h[:3]))
+    np.testing.assert_allclose(np.asarray(wi.shift_wrench(jnp.asarray(out), b, a)),
+                               np.asarray(h), atol=1e-15)
+
+
+# ---------------------------------------------------------------------------------------------
+# Contact-force estimates (5.4)-(5.5)
+# ---------------------------------------------------------------------------------------------
+def _grasp():
+    r = np.array([[0.04, 0.025, 0.0], [0.04, -0.025, 0.0], [-0.04, 0.0, 0.01]])
+    n = r / np.linalg.norm(r, axis=1, keepdims=True)
+    return r, n
+
+
+def _G(r):
+    return np.concatenate([np.vstack([np.eye(3), np.asarray(skew(jnp.asarray(ri)))])
+                           for ri in r], axis=1)
+
+
+def test_static_contact_force_estimate_carries_the_object_weight_with_least_norm():
+    r, n = _grasp()
+    m_o = 0.8
+    g_o = np.array([0.0, 0.0, m_o * 9.81, 0.0, 0.0, 0.0])  # (2.65): left-hand side, +m g e_z
+    f = np.asarray(wi.contact_force_estimate(jnp.asarray(r), jnp.asarray(n), jnp.asarray(g_o)))
+    np.testing.assert_allclose(_G(r) @ f.reshape(-1), g_o, atol=1e-9)
+    np.testing.assert_allclose(f.reshape(-1), np.linalg.pinv(_G(r)) @ g_o, atol=1e-9)
+    h = np.asarray(wi.contact_wrenches(jnp.asarray(f)))
+    assert h.shape == (3, 6) and np.all(h[:, 3:] == 0)
+
+
+def test_dynamic_contact_force_estimate_carries_the_object_dynamics():
+    from armhand_jax.dynamics import object_dynamics
+
+    r, n = _grasp()
+    R = np.asarray(quat_to_mat(axis_angle_to_quat(jnp.array([0.2, 0.1, -0.3]))))
+    v = jnp.array([0.1, -0.2, 0.05, 0.5, -1.0, 0.8])
+    vdot = jnp.array([0.3, 0.1, -0.2, 2.0, 0.5, -1.0])
+    B, c, g = object_dynamics(jnp.array(0.8), jnp.array([2e-3, 3e-3, 4e-3]), jnp.asarray(R), v)
+    w = B @ vdot + c + g
+    # independent Newton-Euler of the object: m (a - g), I w' + w x I w
+    I_w = R @ np.diag([2e-3, 3e-3, 4e-3]) @ R.T
+    w_np = np.concatenate([0.8 * (np.asarray(vdot[:3]) - np.array([0, 0, -9.81])),
+                           I_w @ np.asarray(vdot[3:]) + np.cross(v[3:], I_w @ np.asarray(v[3:]))])
+    np.testing.assert_allclose(np.asarray(w), w_np, atol=1e-12)
+    f = np.asarray(wi.contact_force_estimate(jnp.asarray(r), jnp.asarray(n), w))
+    np.testing.assert_allclose(_G(r) @ f.reshape(-1), w_np, atol=1e-8)
+
+
+# ---------------------------------------------------------------------------------------------
+# Fifth-order trajectory
+# ---------------------------------------------------------------------------------------------
+def test_quintic_pose_is_rest_to_rest_and_its_rates_are_derivatives():
+    p0, p1 = jnp.array([0.4, -0.1, 0.6]), jnp.array([0.7, -0.1, 0.1])
+    q0 = TARGET.quat
+    q1 = mat_to_quat(quat_to_mat(axis_angle_to_quat(jnp.array([0.2, 0.0, 0.5]))) @ R0)
+    f = lambda t: wi.quintic_pose(t, 1.0, 4.0, p0, q0, p1, q1)
+    a, b = f(0.5), f(6.0)
+    np.testing.assert_allclose(np.asarray(a.p), np.asarray(p0))
+    np.testing.assert_allclose(np.asarray(b.p), np.asarray(p1), atol=1e-15)
+    np.testing.assert_allclose(np.abs(np.dot(np.asarray(b.quat), np.asarray(q1))), 1.0, atol=1e-12)
+    for s in (a, b, f(1.0), f(5.0)):
+        assert np.max(np.abs(np.asarray(s.v))) < 1e-12
+        assert np.max(np.abs(np.asarray(s.vdot))) < 1e-9
+    h = 1e-5
+    for t in (1.7, 3.0, 4.4):
+        sp, sm, s0 = f(t + h), f(t - h), f(t)
+        np.testing.assert_allclose(np.asarray(s0.v[:3]), np.asarray(sp.p - sm.p) / (2 * h),
+                                   atol=1e-8)
+        Rd = (quat_to_mat(sp.quat) - quat_to_mat(sm.quat)) / (2 * h)
+        W = np.asarray(Rd @ quat_to_mat(s0.quat).T)
+        np.testing.assert_allclose(np.asarray(s0.v[3:]), [W[2, 1], W[0, 2], W[1, 0]], atol=1e-7)
+        np.testing.assert_allclose(np.asarray(s0.vdot), np.asarray(sp.v - sm.v) / (2 * h),
+                                   atol=1e-6)
