@@ -178,31 +178,31 @@ def test_contact_frame_planner_rotational_spring_follows_the_pendulum_ode():
 # Self-balancing desired internal forces
 # ---------------------------------------------------------------------------------------------
 def _barrett_grasp(a=0.04, b=0.025):
-    """Fingertips symmetric about the object's centre: fingers 1, 2 on one side, thumb opposite."""
+    """Fingertips symmetric about the object's centre: fingers 1, 2 on one side, thumb opposite;
+    outward normals of the object faces they touch."""
     p = np.array([[a, b, 0.0], [a, -b, 0.0], [-a, 0.0, 0.0]])
-    n = np.array([[-1.0, 0, 0], [-1.0, 0, 0], [1.0, 0, 0]])  # pointing into the object
+    n = np.array([[1.0, 0, 0], [1.0, 0, 0], [-1.0, 0, 0]])
     return p, n
 
 
 def test_thesis_normal_force_set_point_is_self_balancing_through_the_grasp_matrix():
     p, n = _barrett_grasp()
-    c = np.zeros(3)
-    f = (np.array([5.0, 5.0, 10.0])[:, None] * n).reshape(-1)
-    G = _grasp_matrix(p, c)
+    f = (np.array([5.0, 5.0, 10.0])[:, None] * -n).reshape(-1)  # fingers push along -n
+    G = _grasp_matrix(p, np.zeros(3))
     np.testing.assert_allclose(G @ f, np.zeros(6), atol=1e-12)
-    G_n = hp.normal_grasp_matrix(jnp.asarray(p), jnp.asarray(n), jnp.asarray(c))
-    out = hp.self_balancing_normal_forces(G_n, jnp.array([5.0, 5.0, 10.0]))
+    out = hp.self_balancing_normal_forces(jnp.asarray(p), jnp.asarray(n),
+                                          jnp.array([5.0, 5.0, 10.0]))
     np.testing.assert_allclose(np.asarray(out), [5.0, 5.0, 10.0], atol=1e-6)
 
 
 def test_unbalanced_normal_forces_are_projected_to_the_nearest_internal_set():
     p, n = _barrett_grasp()
-    G_n = hp.normal_grasp_matrix(jnp.asarray(p), jnp.asarray(n), jnp.zeros(3))
-    out = np.asarray(hp.self_balancing_normal_forces(G_n, jnp.array([5.0, 5.0, 7.0])))
+    out = np.asarray(hp.self_balancing_normal_forces(jnp.asarray(p), jnp.asarray(n),
+                                                     jnp.array([5.0, 5.0, 7.0])))
     # The internal normal forces of this grasp span (1, 1, 2): the projection is (4, 4, 8).
     np.testing.assert_allclose(out, [4.0, 4.0, 8.0], atol=1e-6)
     G = _grasp_matrix(p, np.zeros(3))
-    np.testing.assert_allclose(G @ (out[:, None] * n).reshape(-1), 0.0, atol=1e-6)
+    np.testing.assert_allclose(G @ (out[:, None] * -n).reshape(-1), 0.0, atol=1e-6)
 
 
 def test_projection_of_random_grasps_has_zero_net_wrench_and_is_idempotent():
@@ -211,26 +211,25 @@ def test_projection_of_random_grasps_has_zero_net_wrench_and_is_idempotent():
         N = 7
         n = rng.normal(size=(N, 3))
         n /= np.linalg.norm(n, axis=1, keepdims=True)
-        p = -0.05 * n + 0.03 * rng.normal(size=(N, 3))
-        c = rng.normal(size=3) * 0.01
-        G_n = hp.normal_grasp_matrix(jnp.asarray(p), jnp.asarray(n), jnp.asarray(c))
-        out = np.asarray(hp.self_balancing_normal_forces(G_n, jnp.asarray(rng.uniform(1, 9, N))))
-        G = _grasp_matrix(p, c)
-        np.testing.assert_allclose(G @ (out[:, None] * n).reshape(-1), 0.0, atol=1e-6)
-        again = np.asarray(hp.self_balancing_normal_forces(G_n, jnp.asarray(out)))
-        np.testing.assert_allclose(again, out, atol=1e-6)
+        p = 0.05 * n + 0.03 * rng.normal(size=(N, 3))
+        out = np.asarray(hp.self_balancing_normal_forces(jnp.asarray(p), jnp.asarray(n),
+                                                         jnp.asarray(rng.uniform(1, 9, N))))
+        G = _grasp_matrix(p, np.zeros(3))
+        np.testing.assert_allclose(G @ (out[:, None] * -n).reshape(-1), 0.0, atol=1e-6)
+        again = np.asarray(hp.self_balancing_normal_forces(jnp.asarray(p), jnp.asarray(n),
+                                                           jnp.asarray(out)))
+        # idempotent up to the projector's Tikhonov damping (10 uN here)
+        np.testing.assert_allclose(again, out, atol=1e-4)
 
 
 def test_self_balancing_projection_has_a_finite_gradient_for_a_degenerate_grasp():
-    # All contacts at one point along one line: G_n has rank 1.
-    p = jnp.zeros((3, 3))
+    # All contacts at one point along one line: G has rank 1.
     n = jnp.array([[1.0, 0, 0], [-1.0, 0, 0], [1.0, 0, 0]])
 
     def f(pp):
-        return jnp.sum(hp.self_balancing_normal_forces(
-            hp.normal_grasp_matrix(pp, n, jnp.zeros(3)), jnp.array([5.0, 5.0, 10.0])))
+        return jnp.sum(hp.self_balancing_normal_forces(pp, n, jnp.array([5.0, 5.0, 10.0])))
 
-    g = jax.grad(f)(p)
+    g = jax.grad(f)(jnp.zeros((3, 3)))
     assert np.all(np.isfinite(np.asarray(g)))
 
 
@@ -243,7 +242,7 @@ def test_check_normal_setpoint_rejects_non_positive_forces():
 # ---------------------------------------------------------------------------------------------
 # Normal-projected Jacobian (5.8)
 # ---------------------------------------------------------------------------------------------
-def test_normal_jacobian_maps_finger_rates_to_normal_velocities():
+def test_normal_jacobian_maps_finger_rates_to_squeezing_rates():
     rng = np.random.default_rng(0)
     N, m = 3, 2
     J = rng.normal(size=(N, 3, m))
@@ -253,7 +252,7 @@ def test_normal_jacobian_maps_finger_rates_to_normal_velocities():
     assert Jn.shape == (N, N * m)
     qd = rng.normal(size=N * m)
     tip_v = np.stack([J[j] @ qd[j * m:(j + 1) * m] for j in range(N)])
-    np.testing.assert_allclose(Jn @ qd, np.sum(n * tip_v, axis=1), atol=1e-12)
+    np.testing.assert_allclose(Jn @ qd, np.sum(-n * tip_v, axis=1), atol=1e-12)  # into object
     # Block-diagonal: finger j's rate does not move finger k's normal.
     for j in range(N):
         for k in range(N):
@@ -266,11 +265,16 @@ def test_normal_jacobian_rejects_mismatched_shapes():
         hp.normal_jacobian(jnp.zeros((3, 3, 1)), jnp.zeros((2, 3)))
 
 
-def test_normal_reference_moves_along_the_normals():
-    st = hp.NormalPlannerState(dx=jnp.array([0.001, 0.002, -0.001]), nu=jnp.array([0.1, 0, 0]),
+def test_normal_reference_moves_into_the_object():
+    dx = np.array([0.001, 0.002, -0.001])
+    st = hp.NormalPlannerState(dx=jnp.asarray(dx), nu=jnp.array([0.1, 0, 0]),
                                integral=jnp.zeros(3))
     p, n = _barrett_grasp()
     r, v, a = hp.normal_reference(st, jnp.array([1.0, 2.0, 3.0]), jnp.asarray(p), jnp.asarray(n))
-    np.testing.assert_allclose(np.asarray(r), p + np.array([0.001, 0.002, -0.001])[:, None] * n)
-    np.testing.assert_allclose(np.asarray(v), np.array([0.1, 0, 0])[:, None] * n)
-    np.testing.assert_allclose(np.asarray(a), np.array([1.0, 2.0, 3.0])[:, None] * n)
+    np.testing.assert_allclose(np.asarray(r), p - dx[:, None] * n)
+    np.testing.assert_allclose(np.asarray(v), -np.array([0.1, 0, 0])[:, None] * n)
+    np.testing.assert_allclose(np.asarray(a), -np.array([1.0, 2.0, 3.0])[:, None] * n)
+    # The squeeze is consistent with the normal Jacobian: J_n qd = nu for a unit tip Jacobian.
+    J = np.repeat(np.eye(3)[None], 3, axis=0)  # tip velocity = qd (m = 3)
+    Jn = np.asarray(hp.normal_jacobian(jnp.asarray(J), jnp.asarray(n)))
+    np.testing.assert_allclose(Jn @ np.asarray(v).reshape(-1), [0.1, 0, 0], atol=1e-15)

@@ -27,9 +27,10 @@ error (too little squeeze) moves the reference into the object, along the contac
 
 For an underactuated hand that measures only normal contact forces (the BarrettHand of 5.2),
 (5.1) is projected on the contact normal: one scalar planner per finger
-(:func:`normal_planner_step`), whose reference moves along ``n_j``; the CLIK then uses the
-normal-projected finger Jacobian ``J_f^n = diag(n_j^T J_fj^p)`` of (5.8)
-(:func:`normal_jacobian`).
+(:func:`normal_planner_step`), whose reference moves along the normal into the object; the
+CLIK then uses the normal-projected finger Jacobian ``J_f^n = diag(n_j^T J_fj^p)`` of (5.8)
+(:func:`normal_jacobian`). Normals are the outward unit normals of the object surface, as in
+:mod:`armhand_jax.grasp`; the planners' normal coordinate counts positive into the object.
 
 Every function is written for one world (and, where it says so, one finger); ``vmap`` them.
 Gains are diagonal: vectors of the diagonal entries, positive.
@@ -43,6 +44,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from armhand_jax import grasp
 from armhand_jax.errors import InputError
 from armhand_jax.spatial import (
     axis_angle_to_quat,
@@ -220,24 +222,30 @@ def normal_reference(state: NormalPlannerState, nudot: Array, r_s: Array,
                      normals: Array) -> tuple[Array, Array, Array]:
     """Contact-point references along the normals: (r_d, nu_d, nudot_d), each (N, 3).
 
+    The scalar planners measure displacement into the object (squeezing positive), so the
+    references move along ``-normals``.
+
     Args:
-      r_s: (N, 3) rest contact positions; normals: (N, 3) unit contact normals pointing into the
-        object; both in the same frame (the reference is expressed in it).
+      r_s: (N, 3) rest contact positions; normals: (N, 3) outward unit normals of the object
+        surface (the project's grasp convention); both in the same frame (that of the result).
     """
-    n = normals
-    return r_s + state.dx[:, None] * n, state.nu[:, None] * n, nudot[:, None] * n
+    n_in = -normals
+    return r_s + state.dx[:, None] * n_in, state.nu[:, None] * n_in, nudot[:, None] * n_in
 
 
 def normal_jacobian(J_p: Array, normals: Array) -> Array:
-    """Normal-projected hand Jacobian of (5.8): diag(n_1^T J_f1^p, ..., n_N^T J_fN^p).
+    """Normal-projected hand Jacobian of (5.8): diag(n_1^T J_f1^p, ..., n_N^T J_fN^p), with n_j
+    the direction into the object (minus the outward normal), so that its rows give the rate
+    of the normal planner's coordinate (:func:`normal_reference`).
 
     Args:
       J_p: (N, 3, m) positional Jacobian of each fingertip with respect to its own m actuated
         coordinates (m = 1 for the BarrettHand's one motor per finger).
-      normals: (N, 3) contact normals, in the frame of J_p's rows.
+      normals: (N, 3) outward unit normals of the object, in the frame of J_p's rows.
 
     Returns:
-      (N, N*m) block-diagonal Jacobian mapping the actuated finger rates to the normal rates.
+      (N, N*m) block-diagonal Jacobian mapping the actuated finger rates to the rates of
+      squeezing along the normals.
     """
     J_p = jnp.asarray(J_p)
     normals = jnp.asarray(normals)
@@ -245,7 +253,7 @@ def normal_jacobian(J_p: Array, normals: Array) -> Array:
         raise InputError(f"normal_jacobian needs J_p (N, 3, m) and normals (N, 3); got "
                          f"{J_p.shape} and {normals.shape}")
     N, _, m = J_p.shape
-    rows = jnp.einsum("ni,nim->nm", normals, J_p)  # (N, m)
+    rows = -jnp.einsum("ni,nim->nm", normals, J_p)  # (N, m), inward normals
     eye = jnp.eye(N, dtype=rows.dtype)
     return (eye[:, :, None] * rows[:, None, :]).reshape(N, N * m)
 
@@ -253,30 +261,23 @@ def normal_jacobian(J_p: Array, normals: Array) -> Array:
 # ----------------------------------------------------------------------------------------------
 # Self-balancing desired internal forces
 # ----------------------------------------------------------------------------------------------
-def normal_grasp_matrix(p: Array, normals: Array, center: Array) -> Array:
-    """(6, N) grasp matrix of frictionless point contacts at ``p`` (N, 3) with unit normals
-    ``normals`` (N, 3) about the point ``center`` (3,): column j = [n_j; (p_j - c) x n_j]
-    (the normal columns of (2.66) with the selection of a frictionless contact)."""
-    r = p - center
-    return jnp.concatenate([normals.T, jnp.cross(r, normals).T], axis=0)
+def self_balancing_normal_forces(r: Array, normals: Array, f_nd: Array,
+                                 damping: float = grasp.DEFAULT_DAMPING) -> Array:
+    """Nearest self-balancing set of normal forces to ``f_nd`` (N,): N(G) f_nd.
 
+    The desired forces of (5.1) must be internal forces: zero net wrench on the object, i.e.
+    in the null space of the frictionless grasp matrix G of the contacts
+    (:func:`armhand_jax.grasp.grasp_matrix`, compressive forces positive).
+    N(G) = I - G^+ G is the orthogonal projector (:func:`armhand_jax.grasp.null_space_projector`,
+    damped so a rank-deficient grasp such as the symmetric one of 5.2, with all normals in one
+    plane, keeps a finite gradient).
 
-def self_balancing_normal_forces(G_n: Array, f_nd: Array, damping: float | None = None) -> Array:
-    """Nearest self-balancing set of normal forces to ``f_nd`` (N,): (I - G_n^+ G_n) f_nd.
-
-    The desired forces of (5.1) must be internal forces, i.e. lie in the null space of the grasp
-    matrix (zero net wrench on the object). ``G_n`` (6, N) is the normal grasp matrix
-    (:func:`normal_grasp_matrix`); G_n^+ a damped right pseudo-inverse, ``damping`` relative
-    to the mean eigenvalue of G_n G_n^T, so a rank-deficient grasp (normals through one point,
-    as in the symmetric grasp of 5.2) is fine and the gradient finite; by default 100 machine
-    epsilons of the dtype, so the projection is exact to rounding on well-posed grasps.
+    Args:
+      r: (N, 3) contact points relative to the object centre; normals: (N, 3) outward unit
+        normals of the object; f_nd: (N,) desired compressive normal forces.
     """
-    if damping is None:
-        damping = 100.0 * float(jnp.finfo(G_n.dtype).eps)
-    GGt = G_n @ G_n.T
-    scale = jnp.trace(GGt) / GGt.shape[0] + 1e-30
-    GGt = GGt + damping * scale * jnp.eye(G_n.shape[0], dtype=G_n.dtype)
-    return f_nd - G_n.T @ jnp.linalg.solve(GGt, G_n @ f_nd)
+    G = grasp.grasp_matrix(r, normals, "frictionless")
+    return grasp.null_space_projector(G, damping=damping) @ f_nd
 
 
 def check_normal_setpoint(f_nd) -> np.ndarray:
@@ -294,7 +295,6 @@ __all__ = [
     "PlannerGains",
     "PlannerState",
     "check_normal_setpoint",
-    "normal_grasp_matrix",
     "normal_jacobian",
     "normal_planner_init",
     "normal_planner_step",
