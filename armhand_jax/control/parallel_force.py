@@ -1,0 +1,201 @@
+"""Parallel force/pose control of the fingers (thesis 3.1.2, (3.21)) and Theorem 1's sufficient
+gain conditions (Appendix A, (A.19)-(A.30)).
+
+Pure functions of plain arrays for one finger (``vmap`` over fingers and worlds):
+
+- :func:`parallel_force_wrench`: the operational-space command of (3.21) without gravity,
+  ``u = K_P dx - K_D xdot + f_d n + k_F df_n n + k_I (int df_n) n``;
+- :func:`finger_torques`: ``tau = J^T u + g(q)`` (3.21)/(3.23);
+- :func:`theorem1_conditions`: whether tuned gains satisfy (A.20) and (A.29), with margins.
+
+Conventions: the operational space has dimension d (6 in 3D, 3 for planar worlds); ``n`` is the
+(d,) unit vector ``[n_hat; 0]`` of (3.28) along which the finger pushes on the object, and the
+normal force ``f_n`` (measured by the pad, k dl) and its desired value ``f_d`` are signed scalars
+along it, so ``df_n = f_d - f_n``. ``dx`` is the pose error of the fingertip with respect to the
+palm frame, ``xdot`` its velocity, both expressed in the frame of ``J``.
+
+Gravity: (3.21) adds the operational-space gravity g_j(x_j) inside ``J^T (...)``; here the
+joint-space gravity ``g(q)`` is added after ``J^T``, which is the same for a square, invertible
+finger Jacobian and the natural generalisation for fingers with fewer joints than d.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from armhand_jax.errors import InputError
+
+Array = jax.Array
+
+
+# ----- the law (3.21) -------------------------------------------------------------------------
+def parallel_force_wrench(
+    dx: Array,
+    xdot: Array,
+    n: Array,
+    f_d: Array,
+    f_n: Array,
+    force_integral: Array,
+    K_P: Array,
+    K_D: Array,
+    k_F: Array,
+    k_I: Array,
+) -> Array:
+    """(d,) operational-space command of (3.21), gravity excluded.
+
+    ``u = K_P dx - K_D xdot + f_d n + k_F (f_d - f_n) n + k_I force_integral n`` where
+    ``force_integral`` is the running integral of ``f_d - f_n`` (see :func:`force_error`).
+    ``K_P``, ``K_D``: (d,) diagonals, (d, d) matrices or scalars; ``k_F``, ``k_I``: scalars.
+    """
+    dx, xdot, n = jnp.asarray(dx), jnp.asarray(xdot), jnp.asarray(n)
+    if dx.shape != xdot.shape or dx.shape != n.shape or dx.ndim != 1:
+        raise InputError(
+            f"dx {dx.shape}, xdot {xdot.shape} and n {n.shape} must all be (d,) vectors"
+        )
+    mul = lambda K, v: K @ v if jnp.ndim(K) == 2 else K * v
+    df = force_error(f_d, f_n)
+    return mul(K_P, dx) - mul(K_D, xdot) + (f_d + k_F * df + k_I * force_integral) * n
+
+
+def force_error(f_d: Array, f_n: Array) -> Array:
+    """Normal force error ``df_n = f_d - f_n`` of (3.21), (3.28)."""
+    return f_d - f_n
+
+
+def finger_torques(J: Array, u: Array, gravity: Array | None = None) -> Array:
+    """(n_j,) joint torques ``tau = J^T u (+ g(q))`` of (3.21)/(3.23); ``J``: (d, n_j)."""
+    if J.ndim != 2 or J.shape[0] != u.shape[0]:
+        raise InputError(f"J has shape {J.shape}; expected ({u.shape[0]}, n_j) to match u")
+    tau = J.T @ u
+    return tau if gravity is None else tau + gravity
+
+
+def joint_pd(q_d, qd_d, q, qd, K_p, K_d, gravity=None) -> Array:
+    """Joint PD for the arms, ``K_p (q_d - q) + K_d (qdot_d - qdot) (+ g(q))`` (any joint
+    motion control can drive the arms, 3.1.2)."""
+    tau = K_p * (q_d - q) + K_d * (qd_d - qd)
+    return tau if gravity is None else tau + gravity
+
+
+# ----- Theorem 1 (A.19)-(A.30) ----------------------------------------------------------------
+class Theorem1Gains(NamedTuple):
+    """Gains of (3.21): K_P, K_D as scalars, (d,) diagonals or (d, d) matrices."""
+
+    K_P: Array
+    K_D: Array
+    k_F: Array
+    k_I: Array
+
+
+class Theorem1Bounds(NamedTuple):
+    """Model bounds of Appendix A and the free constant rho of the Lyapunov function (A.18)."""
+
+    lambda_m: Array  # smallest eigenvalue of the operational-space inertia M over the domain
+    lambda_M: Array  # largest eigenvalue of M
+    k_c: Array  # ||C(x, xdot)|| <= k_c ||xdot|| (3.26)
+    k_n: Array  # ||n_dot|| <= k_n ||p_f_dot|| (3.27), (A.16); 0 for flat faces
+    Phi: Array  # radius of the domain D = {||z|| < Phi} (A.22)
+    rho: Array  # positive constant of P (A.19), free to choose
+    k: Array  # pad stiffness (Assumption 3)
+
+
+class Theorem1Result(NamedTuple):
+    """Conditions of Theorem 1; each ``*_margin`` is positive (or >= 0 for A.29) when it holds.
+
+    ``holds`` is the thesis's statement: (A.20), (A.29) and the positivity of Q's second
+    diagonal entry, which (A.29)-(A.30) take for granted (with it negative phi < 0 and (A.29)
+    can hold while Q is indefinite). (A.20) as printed is not sufficient for P > 0: in one
+    dimension P > 0 iff ``rho K_D + K_P > rho^2 M + k_I k / rho``, and the printed
+    ``max{2 rho^2 lambda_M^2 / lambda_m, k_I k / rho}`` can be below that sum.
+    ``p_sufficient`` is the corrected sufficient condition
+    ``rho lambda_m(K_D) + lambda_m(K_P) > rho^2 lambda_M + k_I k / rho`` (from
+    ``z^T P z = (z1 + rho z2)^T M (z1 + rho z2) + [z2; z3]^T P' [z2; z3]``) and
+    ``holds_corrected`` uses it in place of (A.20).
+    """
+
+    a20: Array
+    a20_margin: Array
+    a29: Array
+    a29_margin: Array
+    q22_positive: Array
+    q22: Array
+    p_sufficient: Array
+    p_margin: Array
+    holds: Array
+    holds_corrected: Array
+
+
+def _lambda_min(K: Array) -> Array:
+    K = jnp.asarray(K, dtype=float)
+    if K.ndim == 2:
+        return jnp.linalg.eigvalsh(0.5 * (K + K.T))[0]
+    return jnp.min(K)
+
+
+def theorem1_conditions(gains: Theorem1Gains, bounds: Theorem1Bounds) -> Theorem1Result:
+    """Check Theorem 1's sufficient conditions (A.20) and (A.29)-(A.30) for given gains.
+
+    All inputs may be traced: the margins are differentiable, so a tuner can penalise them.
+    """
+    b = bounds
+    if not isinstance(b.rho, jax.core.Tracer) and float(np.min(np.asarray(b.rho))) <= 0:
+        raise InputError(f"rho must be positive, got {b.rho}")
+    kP = _lambda_min(gains.K_P)
+    kD = _lambda_min(gains.K_D)
+    kF, kI = jnp.asarray(gains.k_F, float), jnp.asarray(gains.k_I, float)
+    rho, k = jnp.asarray(b.rho, float), jnp.asarray(b.k, float)
+    # (A.20)
+    lhs20 = rho * kD + kP
+    rhs20 = jnp.maximum(2 * rho**2 * b.lambda_M**2 / b.lambda_m, kI * k / rho)
+    a20_margin = lhs20 - rhs20
+    # (A.28)-(A.30)
+    q12x2 = k * (1 + kF) + 2 * kI * k / rho * b.k_n * b.Phi
+    q22 = rho * kP - kI * k * (1 + b.Phi * b.k_n)
+    phi = q12x2**2 / q22
+    a29_margin = kD - (rho * b.lambda_M + rho * b.k_c * b.Phi + jnp.maximum(0.0, phi / 4))
+    # corrected sufficient condition for P > 0
+    p_margin = lhs20 - (rho**2 * b.lambda_M + kI * k / rho)
+    a20, a29, q22p, ps = a20_margin > 0, a29_margin >= 0, q22 > 0, p_margin > 0
+    return Theorem1Result(
+        a20=a20, a20_margin=a20_margin, a29=a29, a29_margin=a29_margin,
+        q22_positive=q22p, q22=q22, p_sufficient=ps, p_margin=p_margin,
+        holds=a20 & a29 & q22p, holds_corrected=ps & a29 & q22p,
+    )
+
+
+def lyapunov_matrix(M: Array, K_P: Array, K_D: Array, k_I, k, rho, n: Array) -> Array:
+    """(2d + 1, 2d + 1) matrix P of (A.19) for one configuration (M, n), for direct checks."""
+    d = M.shape[0]
+    KP = K_P if jnp.ndim(K_P) == 2 else jnp.diag(jnp.broadcast_to(K_P, (d,)))
+    KD = K_D if jnp.ndim(K_D) == 2 else jnp.diag(jnp.broadcast_to(K_D, (d,)))
+    z = jnp.zeros((d, 1))
+    return jnp.block(
+        [
+            [M, rho * M, z],
+            [rho * M, rho * KD + KP, -k_I * n[:, None]],
+            [z.T, -k_I * n[None, :], jnp.full((1, 1), rho * k_I / k)],
+        ]
+    )
+
+
+def q_matrix(gains: Theorem1Gains, bounds: Theorem1Bounds) -> Array:
+    """(2, 2) matrix Q of (A.28): V_dot <= -[|z1| |z2|] Q [|z1| |z2|]^T in D."""
+    b = bounds
+    kP, kD = _lambda_min(gains.K_P), _lambda_min(gains.K_D)
+    off = -0.5 * (b.k * (1 + gains.k_F) + 2 * gains.k_I * b.k / b.rho * b.k_n * b.Phi)
+    q11 = kD - b.rho * b.lambda_M - b.rho * b.k_c * b.Phi
+    q22 = b.rho * kP - gains.k_I * b.k * (1 + b.Phi * b.k_n)
+    return jnp.array([[q11, off], [off, q22]])
+
+
+def theorem1_rho_scan(gains: Theorem1Gains, bounds: Theorem1Bounds, rhos) -> Theorem1Result:
+    """:func:`theorem1_conditions` for each candidate rho (R,) (``bounds.rho`` is ignored):
+    rho is a free constant of the proof, so the gains satisfy Theorem 1 if any rho works."""
+    rhos = jnp.asarray(rhos, dtype=float)
+    if rhos.ndim != 1 or not bool(jnp.all(rhos > 0)):
+        raise InputError("rhos must be a 1-D array of positive candidate values")
+    return jax.vmap(lambda r: theorem1_conditions(gains, bounds._replace(rho=r)))(rhos)
