@@ -10,6 +10,7 @@ from armhand_jax.control.parallel_force import (
     Theorem1Gains,
     finger_torques,
     lyapunov_matrix,
+    parallel_force,
     parallel_force_wrench,
     q_matrix,
     theorem1_conditions,
@@ -170,3 +171,130 @@ def test_rho_scan_finds_the_rho_values_for_which_the_conditions_hold():
 def test_theorem1_margins_are_differentiable_in_the_gains():
     f = lambda kd: theorem1_conditions(THESIS_12._replace(K_D=kd), BOUNDS).a29_margin
     np.testing.assert_allclose(float(jax.grad(f)(150.0)), 1.0)
+
+
+# ----- the Controller on the 3D two-arm test system, against MuJoCo C ----------------------------
+def _hold_model(n, q0):
+    """A planner that holds q~_d = q0 (main task J~ = I, no secondary tasks, no constraints)."""
+    from armhand_jax.planner import MainTask, PlannerModel, PlannerParams, supervisor_params
+
+    model = PlannerModel(
+        main=lambda q, t: MainTask(J=jnp.eye(n), G=jnp.eye(n), error=q0 - q, xdot_d=jnp.zeros(n)),
+        tasks=(), costs=lambda q, p: jnp.zeros(1), weights=np.ones(n))
+    params = PlannerParams(K_o=jnp.asarray(5.0), task_gains=(), task_desired=(), task_params=(),
+                           cost_params=None, gammas=jnp.ones(1), k_grad=jnp.asarray(1.0),
+                           damping=jnp.asarray(0.0), task_damping=jnp.asarray(1e-6),
+                           supervisor=supervisor_params(1.0, 0.5, 10.0))
+    return model, params
+
+
+@pytest.fixture(scope="module")
+def held(two_arm):
+    from armhand_jax.control.base import Obs
+
+    n, N = two_arm.n, two_arm.n_fingers
+    rng = np.random.default_rng(5)
+    q0 = jnp.asarray(rng.uniform(-0.5, 0.5, n))
+    model, pparams = _hold_model(n, q0)
+    dirs = rng.normal(size=(N, 3))
+    dirs = jnp.asarray(dirs / np.linalg.norm(dirs, axis=1, keepdims=True))
+    f_d = np.array([2.0, 1.0, 0.5, 0.2, 1.5])
+    ctrl, params = parallel_force(two_arm, model, pparams, np.zeros(0), lambda q: dirs, f_d,
+                                  K_P=np.array([300.0, 300, 300, 2, 2, 2]), K_D=3.0, k_F=1.25,
+                                  k_I=10.0, arm_kp=20.0, arm_kd=0.5, period=0.001)
+
+    def obs(q, qd, f_n):
+        return Obs(q=q, qd=qd, object_pos=jnp.zeros(3), object_quat=jnp.array([1.0, 0, 0, 0]),
+                   object_vel=jnp.zeros(6), normal_force=f_n, wrist_wrench=jnp.zeros((2, 6)),
+                   t=jnp.zeros(()))
+
+    @jax.jit
+    def run(q, qd, f_n):
+        o = obs(q, qd, f_n)
+        state = ctrl.init(params, obs(q0, jnp.zeros(n), f_n))
+        return ctrl.step(params, state, o, jnp.zeros(()))
+
+    return dict(system=two_arm, q0=q0, dirs=dirs, f_d=f_d, run=run, params=params, ctrl=ctrl)
+
+
+def _mj_reference(system, q, qd, dirs, f_d, f_n, q_d, K_P, K_D, k_F):
+    """Independent finger torques from MuJoCo C: site frames, mj_jacSite, mj_rne."""
+    import mujoco
+
+    m = system.mj_model
+    d = mujoco.MjData(m)
+
+    def frames(qq):
+        d.qpos[:] = m.qpos0
+        d.qpos[system.qpos_adr] = qq
+        d.qvel[:] = 0
+        d.qvel[system.dof_adr] = qd
+        mujoco.mj_forward(m, d)
+        out = []
+        for f in system.fingers:
+            pa = system.palm_body_ids[f.arm]
+            Ra = d.xmat[pa].reshape(3, 3).copy()
+            p = Ra.T @ (d.site_xpos[f.tip_site_id] - d.xpos[pa])
+            R = Ra.T @ d.site_xmat[f.tip_site_id].reshape(3, 3)
+            jp, jr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
+            mujoco.mj_jacSite(m, d, jp, jr, f.tip_site_id)
+            cols = system.dof_adr[np.asarray(f.q_index)]
+            J = np.vstack([Ra.T @ jp[:, cols], Ra.T @ jr[:, cols]])
+            out.append((p, R, J, Ra))
+        return out
+
+    cur, des = frames(np.asarray(q)), frames(np.asarray(q_d))
+    tau = np.zeros(system.n)
+    for j, f in enumerate(system.fingers):
+        p, R, J, Ra = cur[j]
+        pd_, Rd, _, _ = des[j]
+        qe = np.zeros(4)
+        mujoco.mju_mat2Quat(qe, (Rd @ R.T).flatten())
+        qe *= np.sign(qe[0]) if qe[0] != 0 else 1.0
+        dx = np.concatenate([pd_ - p, qe[1:]])
+        xdot = J @ np.asarray(qd)[np.asarray(f.q_index)]
+        nvec = np.concatenate([Ra.T @ np.asarray(dirs[j]), np.zeros(3)])
+        u = K_P * dx - K_D * xdot + (f_d[j] + k_F * (f_d[j] - f_n[j])) * nvec
+        tau[np.asarray(f.q_index)] = J.T @ u
+    # gravity at zero velocity
+    d.qpos[:] = m.qpos0
+    d.qpos[system.qpos_adr] = np.asarray(q)
+    d.qvel[:] = 0
+    mujoco.mj_forward(m, d)
+    g = d.qfrc_bias[system.dof_adr].copy()
+    return tau, g
+
+
+def test_controller_at_the_reference_applies_the_feedforward_forces_and_gravity(held):
+    s = held["system"]
+    f_n = jnp.asarray(held["f_d"])
+    _, cmd, info = held["run"](held["q0"], jnp.zeros(s.n), f_n)
+    tau_f, g = _mj_reference(s, held["q0"], np.zeros(s.n), held["dirs"], held["f_d"],
+                             held["f_d"], held["q0"], np.array([300.0, 300, 300, 2, 2, 2]), 3.0,
+                             1.25)
+    arm = np.concatenate([np.asarray(a.q_index) for a in s.arms])
+    np.testing.assert_allclose(np.asarray(cmd.tau), tau_f + g, atol=1e-9)
+    assert np.abs(tau_f[arm]).max() == 0.0 and np.abs(tau_f).max() > 1e-3
+    assert float(jnp.abs(info["finger_pose_error"]).max()) < 1e-12
+
+
+def test_controller_finger_torques_match_an_independent_mujoco_computation(held):
+    s = held["system"]
+    rng = np.random.default_rng(9)
+    q = held["q0"] + jnp.asarray(rng.normal(scale=0.05, size=s.n))
+    qd = jnp.asarray(rng.normal(scale=0.3, size=s.n))
+    f_n = jnp.asarray(held["f_d"]) + jnp.asarray(rng.normal(scale=0.3, size=s.n_fingers))
+    state, cmd, info = held["run"](q, qd, f_n)
+    # the planner moved q_d by one step towards q0 from q0: it stays q0
+    np.testing.assert_allclose(np.asarray(info["q_d"]), np.asarray(held["q0"]), atol=1e-12)
+    tau_f, g = _mj_reference(s, q, qd, held["dirs"], held["f_d"], np.asarray(f_n), held["q0"],
+                             np.array([300.0, 300, 300, 2, 2, 2]), 3.0, 1.25)
+    arm = np.concatenate([np.asarray(a.q_index) for a in s.arms])
+    fing = np.setdiff1d(np.arange(s.n), arm)
+    np.testing.assert_allclose(np.asarray(cmd.tau)[fing], (tau_f + g)[fing], atol=1e-9)
+    # arms: joint PD on the planner's reference plus gravity
+    pd = 20.0 * (np.asarray(held["q0"]) - np.asarray(q)) + 0.5 * (0 - np.asarray(qd))
+    np.testing.assert_allclose(np.asarray(cmd.tau)[arm], (pd + g)[arm], atol=1e-9)
+    # the force integral accumulates f_d - f_n over one period
+    np.testing.assert_allclose(np.asarray(state.force_integral),
+                               1e-3 * (held["f_d"] - np.asarray(f_n)), atol=1e-15)

@@ -21,7 +21,8 @@ finger Jacobian and the natural generalisation for fingers with fewer joints tha
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from collections.abc import Callable
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -199,3 +200,168 @@ def theorem1_rho_scan(gains: Theorem1Gains, bounds: Theorem1Bounds, rhos) -> The
     if rhos.ndim != 1 or not bool(jnp.all(rhos > 0)):
         raise InputError("rhos must be a 1-D array of positive candidate values")
     return jax.vmap(lambda r: theorem1_conditions(gains, bounds._replace(rho=r)))(rhos)
+
+
+# ----- the Controller (planner (3.20) + law (3.21) for the fingers + joint PD for the arms) -----
+class ParallelForceGains(NamedTuple):
+    """Controller gains as raw parameters, ``value = exp(raw)`` (:func:`~armhand_jax.control.
+    base.log_positive`; the gains span 1 to 2e5): K_P, K_D (6,) operational-space diagonals of
+    (3.21) in the palm frame (rows [x, y, z, rx, ry, rz]); k_F, k_I (N,) per finger; arm_kp,
+    arm_kd (n_arm,) joint PD of the arm joints (in the order of ``arm_index``)."""
+
+    K_P: Array
+    K_D: Array
+    k_F: Array
+    k_I: Array
+    arm_kp: Array
+    arm_kd: Array
+
+
+class ParallelForceParams(NamedTuple):
+    """Params of :func:`parallel_force`: raw controller gains, the desired normal forces and the
+    planner's params (plain values, see :class:`~armhand_jax.planner.PlannerParams`)."""
+
+    gains: ParallelForceGains
+    f_d: Array  # (N,) desired normal forces along n (compressive positive)
+    planner: Any
+
+
+class ParallelForceState(NamedTuple):
+    planner: Any  # PlannerState: q~_d and the supervisor
+    force_integral: Array  # (N,) integral of f_d - f_n
+    step: Array  # () number of control steps taken
+
+
+def parallel_force(
+    system,
+    planner_model,
+    planner_params,
+    eta0,
+    push_directions: Callable[[Array], Array],
+    f_d,
+    K_P=2e5,
+    K_D=150.0,
+    k_F=12.5,
+    k_I=10.0,
+    arm_kp=20.0,
+    arm_kd=0.5,
+    period: float | None = None,
+    gravity_compensation: bool = True,
+    planner_active=None,
+):
+    """Chapter 3 controller: planner (3.20) + parallel force/pose law (3.21) for the fingers,
+    joint PD for the arms; returns ``(controller, params)``.
+
+    Every control period the planner advances its references q~_d = [q_d; eta_d] (it never reads
+    the plant: no object feedback, as in the thesis); the arm joints follow q_d, qdot_d with
+    ``arm_kp (q_d - q) + arm_kd (qdot_d - qdot)``; finger j gets
+    ``J_j^T (K_P dx_j - K_D xdot_j + (f_dj + k_Fj df_j + k_Ij int df_j) n_j)`` with dx_j the pose
+    error of the fingertip relative to its palm between q_d and q, J_j the fingertip Jacobian
+    relative to the palm and n_j the push direction, all in the palm frame; the nominal gravity
+    g(q) is added on every joint (``gravity_compensation``).
+
+    Args:
+      system: the controller's nominal :class:`~armhand_jax.system.System`.
+      planner_model, planner_params: the planning problem (:class:`~armhand_jax.planner.
+        PlannerModel`) on q~ = [q; eta] and its params.
+      eta0: (n_eta,) initial contact variables; q~_d(0) = [q measured at init; eta0].
+      push_directions: ``q~_d -> (N, 3)`` world-frame unit vectors along which each finger
+        pushes (the inward normals of the planned contacts).
+      f_d: (N,) desired normal forces (the thesis's 2, -2, 0.2, -0.2 N are these magnitudes
+        written along the world z axis).
+      K_P, K_D: scalars or (6,); k_F, k_I: scalars or (N,); arm_kp, arm_kd: scalars or (n_arm,).
+      period: control period (default: the model timestep); the planner's sample time T.
+      planner_active: initial stack membership (default: all tasks in).
+    """
+    from armhand_jax.control.base import Command, Controller, log_positive, raw_log_positive
+    from armhand_jax.planner import planner_init, planner_step
+    from armhand_jax.spatial import block_rotation, rot_error
+
+    n = system.n
+    fingers = system.fingers
+    N = len(fingers)
+    arm_index = np.concatenate([np.asarray(a.q_index, dtype=int) for a in system.arms])
+    eta0 = np.asarray(eta0, dtype=float)
+    if np.shape(planner_model.weights) != (n + eta0.shape[0],):
+        raise InputError(
+            f"planner model has {np.shape(planner_model.weights)[0]} coordinates but the system "
+            f"has {n} joints and eta0 {eta0.shape[0]} contact variables"
+        )
+    f_d = np.broadcast_to(np.asarray(f_d, dtype=float), (N,))
+    dt = float(system.mj_model.opt.timestep) if period is None else float(period)
+    if dt <= 0:
+        raise InputError(f"period must be positive, got {period}")
+
+    def vec(x, size, name):
+        v = np.asarray(x, dtype=float)
+        try:
+            v = np.broadcast_to(v, (size,)).copy()
+        except ValueError:
+            raise InputError(f"{name} must be a scalar or ({size},), got shape {v.shape}") from None
+        if np.any(v <= 0):
+            raise InputError(f"{name} must be positive, got {x}")
+        return raw_log_positive(v)
+
+    gains = ParallelForceGains(
+        K_P=vec(K_P, 6, "K_P"), K_D=vec(K_D, 6, "K_D"), k_F=vec(k_F, N, "k_F"),
+        k_I=vec(k_I, N, "k_I"), arm_kp=vec(arm_kp, arm_index.size, "arm_kp"),
+        arm_kd=vec(arm_kd, arm_index.size, "arm_kd"),
+    )
+    params = ParallelForceParams(gains, jnp.asarray(f_d), planner_params)
+    nu = system.mj_model.nu
+
+    def init(params: ParallelForceParams, obs) -> ParallelForceState:
+        q_tilde = jnp.concatenate([obs.q, jnp.asarray(eta0, dtype=obs.q.dtype)])
+        ps = planner_init(planner_model, q_tilde, planner_active)
+        return ParallelForceState(ps, jnp.zeros((N,), obs.q.dtype), jnp.zeros((), jnp.int32))
+
+    def step(params: ParallelForceParams, state: ParallelForceState, obs, t):
+        from armhand_jax.kinematics import forward_kinematics
+
+        g = jax.tree_util.tree_map(log_positive, params.gains)
+        ps, out = planner_step(planner_model, params.planner, state.planner, t, dt)
+        q_d, qd_d = out.q[:n], out.qdot[:n]
+        kin = forward_kinematics(system, obs.q)
+        kin_d = forward_kinematics(system, q_d)
+        dirs = push_directions(out.q)
+        tau = jnp.zeros((n,), obs.q.dtype)
+        tau = tau.at[arm_index].set(
+            joint_pd(q_d[arm_index], qd_d[arm_index], obs.q[arm_index], obs.qd[arm_index],
+                     g.arm_kp, g.arm_kd)
+        )
+        f_n = obs.normal_force
+        dxs = []
+        for j, f in enumerate(fingers):
+            a = f.arm
+            R_a, R_ad = kin.palm_rot[a], kin_d.palm_rot[a]
+            p_rel = R_a.T @ (kin.tip_pos[j] - kin.palm_pos[a])
+            p_rel_d = R_ad.T @ (kin_d.tip_pos[j] - kin_d.palm_pos[a])
+            e_rot = rot_error(R_ad.T @ kin_d.tip_rot[j], R_a.T @ kin.tip_rot[j])
+            dx = jnp.concatenate([p_rel_d - p_rel, e_rot])
+            J = block_rotation(R_a).T @ kin.tip_jac[j][:, np.asarray(f.q_index)]
+            xdot = J @ obs.qd[np.asarray(f.q_index)]
+            n6 = jnp.concatenate([R_a.T @ dirs[j], jnp.zeros(3, dirs.dtype)])
+            u = parallel_force_wrench(dx, xdot, n6, params.f_d[j], f_n[j],
+                                      state.force_integral[j], g.K_P, g.K_D, g.k_F[j], g.k_I[j])
+            tau = tau.at[np.asarray(f.q_index)].set(J.T @ u)
+            dxs.append(dx)
+        if gravity_compensation:
+            from armhand_jax.dynamics import gravity_forces
+
+            tau = tau + gravity_forces(system, obs.q).astype(tau.dtype)
+        integral = state.force_integral + dt * force_error(params.f_d, f_n)
+        info = {
+            "q_d": q_d, "qdot_d": qd_d, "eta_d": out.q[n:],
+            "active": out.active, "rho": out.rho, "cost": out.cost, "costs": out.costs,
+            "sigmas": jnp.concatenate([jnp.atleast_1d(s) for s in out.sigmas])
+            if out.sigmas else jnp.zeros((0,)),
+            "object_error": out.error, "main_residual": out.main_residual,
+            "removed": out.supervisor.removed, "reinserted": out.supervisor.reinserted,
+            "cost_predicted": out.supervisor.cost_predicted,
+            "force_error": force_error(params.f_d, f_n), "finger_pose_error": jnp.stack(dxs),
+            "tau": tau,
+        }
+        new = ParallelForceState(ps, integral, state.step + 1)
+        return new, Command(tau=tau, ctrl=jnp.zeros((nu,), tau.dtype)), info
+
+    return Controller(init=init, step=step, period=dt, name="parallel_force"), params

@@ -109,6 +109,8 @@ def at_or_below(x: Array, threshold: Array) -> Array:
 
 def select_max(metrics: Array, eligible: Array) -> Array:
     """(m,) one-hot of the eligible entry with the largest metric (3.14); zeros if none is."""
+    if metrics.shape[0] == 0:
+        return metrics
     masked = jnp.where(eligible > 0.5, metrics, -jnp.inf)
     onehot = jax.nn.one_hot(jnp.argmax(masked), metrics.shape[0], dtype=metrics.dtype)
     return onehot * jnp.where(jnp.any(eligible > 0.5), 1.0, 0.0)
