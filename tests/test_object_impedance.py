@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from armhand_jax import InputError
+from armhand_jax import InputError, grasp, surfaces
 from armhand_jax.control import object_impedance as oi
 
 RNG = np.random.default_rng(4)
@@ -178,47 +178,23 @@ def test_external_forces_impose_the_impedance_dynamics_4_2_on_a_free_body():
         pts = [_ellipsoid_point(u, v) for u, v in rng.uniform(-1.5, 1.5, size=(4, 2)) * 2]
         r = np.array([R_o @ p for p, _ in pts])
         normals = np.array([R_o @ n for _, n in pts])
-        G = np.asarray(oi.point_contact_grasp_matrix(jnp.array(r)))
-
-        h_delta = oi.elastic_wrench(*(jnp.array(x) for x in (p_o, R_o, p_od, R_od, K_p, K_o)))
-        wrench = oi.impedance_wrench(*(jnp.array(x) for x in (B_o, c_o, g_o, vdot_od,
-                                                               v_od - v_o)), h_delta,
-                                     jnp.array(K_v))
-        f_cEd = np.asarray(oi.external_forces(jnp.array(G), wrench))
-        f_cId = np.asarray(oi.internal_forces(jnp.array(G), jnp.array(normals), 10.0))
+        obj = oi.ObjectTerms(*(jnp.array(x) for x in (p_o, R_o, v_o, B_o, c_o, g_o)))
+        tgt = oi.ObjectTarget(*(jnp.array(x) for x in (p_od, R_od, v_od, vdot_od)))
+        out = oi.desired_contact_forces(obj, tgt, jnp.array(r), jnp.array(normals),
+                                        jnp.array(K_v), jnp.array(K_p), jnp.array(K_o), 10.0,
+                                        damping=0.0)
+        G, h_delta = np.asarray(out["G"]), np.asarray(out["h_delta"])
+        f_cEd, f_cId = np.asarray(out["f_cEd"]), np.asarray(out["f_cId"])
+        np.testing.assert_allclose(
+            h_delta, _h_delta_as_printed(p_o, R_o, p_od, R_od, K_p, K_o), rtol=1e-10, atol=1e-9)
         h_e = rng.normal(size=6) * [1, 1, 1, 0.1, 0.1, 0.1]
         for df in (np.zeros(12), rng.normal(size=12)):
             f_applied = f_cEd - df + f_cId
             d.xfrc_applied[1] = G @ f_applied - h_e  # wrench at the CoG, world frame, (2.65)
             mujoco.mj_forward(m, d)
             vdot_o = np.concatenate([d.qacc[:3], R_o @ d.qacc[3:6]])
-            lhs = B_o @ (vdot_od - vdot_o) + K_v @ (v_od - v_o) + np.asarray(h_delta)
+            lhs = B_o @ (vdot_od - vdot_o) + K_v @ (v_od - v_o) + h_delta
             np.testing.assert_allclose(lhs, h_e + G @ df, atol=1e-9)
-
-
-def test_grasp_matrix_maps_point_forces_to_the_wrench_about_the_centre_of_gravity():
-    r = RNG.normal(size=(3, 3))
-    f = RNG.normal(size=(3, 3))
-    G = oi.point_contact_grasp_matrix(jnp.array(r))
-    want = np.concatenate([f.sum(0), np.cross(r, f).sum(0)])
-    np.testing.assert_allclose(G @ f.reshape(-1), want, rtol=1e-12)
-    Gp = oi.planar_grasp_matrix(G)
-    fp = f.copy()
-    fp[:, 1] = 0
-    full = np.asarray(G @ fp.reshape(-1))
-    np.testing.assert_allclose(Gp @ fp[:, [0, 2]].reshape(-1), full[[0, 2, 4]], rtol=1e-12)
-
-
-def test_external_forces_reproduce_the_wrench_with_minimum_weighted_norm():
-    r = RNG.normal(size=(4, 3)) * 0.1
-    G = np.asarray(oi.point_contact_grasp_matrix(jnp.array(r)))
-    wrench = RNG.normal(size=6)
-    W = RNG.uniform(0.5, 2.0, 12)
-    f = np.asarray(oi.external_forces(jnp.array(G), jnp.array(wrench), jnp.array(W)))
-    np.testing.assert_allclose(G @ f, wrench, atol=1e-12)
-    # minimum of f^T W f subject to G f = w: f = W^-1 G^T lambda (Lagrange), via scipy-free lstsq
-    lam = np.linalg.lstsq(G @ np.diag(1 / W) @ G.T, wrench, rcond=None)[0]
-    np.testing.assert_allclose(f, np.diag(1 / W) @ G.T @ lam, atol=1e-12)
 
 
 # --------------------------------------------------------------------------------------------
@@ -230,8 +206,8 @@ def test_internal_forces_exert_no_net_wrench_and_project_the_inward_normals():
     pts = [_ellipsoid_point(u, v) for u, v in RNG.uniform(-3, 3, size=(4, 2))]
     r = jnp.array([p for p, _ in pts])
     n = jnp.array([q for _, q in pts])
-    G = oi.point_contact_grasp_matrix(r)
-    f = np.asarray(oi.internal_forces(G, n, 10.0))
+    G = grasp.grasp_matrix(r, n, "hard_finger")
+    f = np.asarray(oi.internal_forces(G, n, 10.0, damping=0.0))
     np.testing.assert_allclose(G @ f, 0.0, atol=1e-12)
     # -f_o n - f lies in range(G^T) (orthogonal to the null space): f is the internal force
     # closest to pushing with f_o along every inward normal
@@ -246,9 +222,9 @@ def test_internal_forces_squeeze_along_the_normals_at_frictionless_equilibrium()
     r = np.stack([a * np.cos(us), np.zeros(4), b * np.sin(us)], axis=1)
     n = np.stack([b * np.cos(us), np.zeros(4), a * np.sin(us)], axis=1)
     n /= np.linalg.norm(n, axis=1, keepdims=True)
-    G = oi.planar_grasp_matrix(oi.point_contact_grasp_matrix(jnp.array(r)))
-    f = oi.internal_forces(G, jnp.array(n[:, [0, 2]]), 10.0)
-    np.testing.assert_allclose(f, -10.0 * n[:, [0, 2]].reshape(-1), atol=1e-12)
+    G = grasp.grasp_matrix(jnp.array(r), jnp.array(n), "hard_finger")
+    f = oi.internal_forces(G, jnp.array(n), 10.0, damping=0.0)
+    np.testing.assert_allclose(f, -10.0 * n.reshape(-1), atol=1e-12)
 
 
 # --------------------------------------------------------------------------------------------
@@ -256,38 +232,17 @@ def test_internal_forces_squeeze_along_the_normals_at_frictionless_equilibrium()
 # --------------------------------------------------------------------------------------------
 
 A_ELL, B_ELL = 0.07, 0.028
+CHARTS = {
+    "planar_ellipse": surfaces.PlanarEllipse(jnp.array([A_ELL, B_ELL])),
+    "ellipsoid": surfaces.Ellipsoid(jnp.array([0.07, 0.05, 0.03])),
+    "sphere": surfaces.Sphere(jnp.array(0.05)),
+}
 
 
-def _ellipse(xi):
-    u = xi[0]
-    r = jnp.stack([A_ELL * jnp.cos(u), 0.0 * u, B_ELL * jnp.sin(u)])
-    n = jnp.stack([B_ELL * jnp.cos(u), 0.0 * u, A_ELL * jnp.sin(u)])
-    return r, n / jnp.linalg.norm(n)
-
-
-def _ellipsoid(xi, abc=(0.07, 0.05, 0.03)):
-    a, b, c = abc
-    u, v = xi[0], xi[1]
-    r = jnp.stack([a * jnp.cos(u) * jnp.cos(v), b * jnp.sin(u) * jnp.cos(v), c * jnp.sin(v)])
-    n = jnp.stack([jnp.cos(u) * jnp.cos(v) / a, jnp.sin(u) * jnp.cos(v) / b, jnp.sin(v) / c])
-    return r, n / jnp.linalg.norm(n)
-
-
-def _sphere(xi):
-    return _ellipsoid(xi, (0.05, 0.05, 0.05))
-
-
-def test_grasp_cost_matches_the_residual_formula_and_vanishes_at_equilibrium():
-    r, n = jax.vmap(_ellipsoid)(jnp.array(RNG.uniform(-3, 3, size=(4, 2))))
-    r, n = np.asarray(r), np.asarray(n)
-    rho_f = np.sum(n.sum(0) ** 2)
-    rho_m = np.sum(np.cross(r, n).sum(0) ** 2)
-    want = np.exp(0.5 * rho_f + 0.5 * rho_m / np.sum(r**2)) - 1
-    np.testing.assert_allclose(oi.grasp_cost(jnp.array(r), jnp.array(n)), want, rtol=1e-12)
-    assert want > 1e-3
-    xi_opt = jnp.array([[0.0], [np.pi / 2], [np.pi], [3 * np.pi / 2]])
-    r0, n0 = jax.vmap(_ellipse)(xi_opt)
-    assert abs(float(oi.grasp_cost(r0, n0))) < 1e-14
+def _chart_xi(chart, rng):
+    if chart.dim == 1:
+        return rng.uniform(-0.5, 0.5, size=(4, 1)) + np.arange(4)[:, None] * 1.6
+    return np.stack([rng.uniform(-1.2, 1.2, 4), rng.uniform(-3, 3, 4)], axis=1)
 
 
 def _fd_grad(fun, x, h=1e-6):
@@ -299,34 +254,60 @@ def _fd_grad(fun, x, h=1e-6):
     return g
 
 
-@pytest.mark.parametrize("surface,k", [(_ellipse, 1), (_ellipsoid, 2), (_sphere, 2)],
-                         ids=["ellipse", "ellipsoid", "sphere"])
-def test_virtual_forces_are_tangent_and_equal_minus_the_surface_gradient(surface, k):
-    xi = RNG.uniform(-1.2, 1.2, size=(4, k)) + np.arange(4)[:, None] * 1.4
-    f, U = jax.jit(lambda x: oi.virtual_forces(surface, x))(jnp.array(xi))
+def _cost_of_xi(chart, R_o):
+    """U (4.8) of contacts xi written out with numpy from the chart's points and normals."""
+    def U(xi):
+        r = np.array([R_o @ np.asarray(chart.point(jnp.array(x))) for x in xi])
+        n = np.array([R_o @ np.asarray(chart.normal(jnp.array(x))) for x in xi])
+        rho_f = np.sum(n.sum(0) ** 2)
+        rho_m = np.sum(np.cross(r, n).sum(0) ** 2)
+        return np.exp(0.5 * rho_f + 0.5 * rho_m / np.sum(r**2)) - 1
+    return U
+
+
+@pytest.mark.parametrize("name", list(CHARTS))
+def test_virtual_forces_are_tangent_and_equal_minus_the_surface_gradient(name):
+    chart = CHARTS[name]
+    rng = np.random.default_rng(7)
+    xi = _chart_xi(chart, rng)
+    R_o = _rot([0, 1, 0], 0.4) if chart.dim == 1 else Rotation.random(random_state=rng).as_matrix()
+    f, U = jax.jit(oi.virtual_forces)(chart, jnp.array(xi), jnp.array(R_o))
     f = np.asarray(f)
-    r, n = jax.vmap(surface)(jnp.array(xi))
-    assert float(U) > 1e-4 and np.linalg.norm(f) > 1e-3
+    U_of = _cost_of_xi(chart, R_o)
+    np.testing.assert_allclose(U, U_of(xi), rtol=1e-12)
+    assert float(U) > 1e-3 and np.linalg.norm(f) > 1e-3
     # tangent to the surface at every contact
-    np.testing.assert_allclose(np.sum(f * np.asarray(n), axis=1), 0.0, atol=1e-12)
-    # directional derivatives of U along the surface: dU/dxi_j = T_j^T nabla_r U_j, from
-    # central finite differences of U(xi)
-    U_of = lambda x: float(oi.grasp_cost(*jax.vmap(surface)(jnp.array(x))))  # noqa: E731
+    n = np.array([R_o @ np.asarray(chart.normal(jnp.array(x))) for x in xi])
+    np.testing.assert_allclose(np.sum(f * n, axis=1), 0.0, atol=1e-12)
+    # in the chart's tangent span (for the planar ellipse: in the x-z plane)
+    T = np.array([R_o @ np.asarray(chart.tangents(jnp.array(x))) for x in xi])  # (N, 3, dim)
+    for Tj, fj in zip(T, f, strict=True):
+        coef = np.linalg.lstsq(Tj, fj, rcond=None)[0]
+        np.testing.assert_allclose(Tj @ coef, fj, atol=1e-12)
+    # dU/dxi_j = T_j^T nabla_r U_j, against central finite differences of U(xi)
     dU = _fd_grad(U_of, xi)
-    T = np.asarray(jax.vmap(jax.jacfwd(lambda x: surface(x)[0]))(jnp.array(xi)))  # (N, 3, k)
     np.testing.assert_allclose(np.einsum("nik,ni->nk", T, -f), dU, rtol=1e-6, atol=1e-9)
-    if surface is not _ellipsoid:  # orthogonal charts: (4.4) as printed
-        h = np.linalg.norm(T, axis=1)  # (N, k)
-        hat = T / h[:, None, :]
-        printed = np.einsum("nk,nik->ni", dU / h, hat)
+    if name != "ellipsoid":  # orthogonal charts: (4.4) as printed
+        h = np.linalg.norm(T, axis=1)  # (N, dim): h_u, h_v
+        printed = np.einsum("nk,nik->ni", dU / h, T / h[:, None, :])
         np.testing.assert_allclose(-f, printed, rtol=1e-6, atol=1e-9)
 
 
-def test_virtual_forces_vanish_at_the_optimal_grasp():
+def test_virtual_forces_and_cost_vanish_at_the_optimal_grasp():
     xi_opt = jnp.array([[0.0], [np.pi / 2], [np.pi], [3 * np.pi / 2]])
-    f, U = oi.virtual_forces(_ellipse, xi_opt)
+    f, U = oi.virtual_forces(CHARTS["planar_ellipse"], xi_opt, jnp.eye(3))
     np.testing.assert_allclose(f, 0.0, atol=1e-12)
     assert abs(float(U)) < 1e-14
+
+
+def test_virtual_forces_have_a_finite_gradient_at_the_optimal_grasp():
+    chart = CHARTS["planar_ellipse"]
+
+    def f(xi):
+        return jnp.sum(oi.virtual_forces(chart, xi, jnp.eye(3))[0] ** 2)
+
+    g = jax.grad(f)(jnp.array([[0.0], [np.pi / 2], [np.pi], [3 * np.pi / 2]]))
+    assert np.all(np.isfinite(g))
 
 
 # --------------------------------------------------------------------------------------------
@@ -483,19 +464,27 @@ def _planar_scene(rng, n=14):
 def test_control_law_assembles_the_pieces_into_the_thesis_forces():
     obj, tgt, con, fin = _planar_scene(np.random.default_rng(1))
     tau, info = oi.control_law(oi.default_gains(), obj, tgt, con, fin, planar=True)
-    G = np.asarray(oi.planar_grasp_matrix(oi.point_contact_grasp_matrix(con.r)))
-    np.testing.assert_allclose(G @ np.asarray(info["f_cEd"]), info["wrench"], atol=1e-10)
-    np.testing.assert_allclose(G @ np.asarray(info["f_cId"]), 0.0, atol=1e-10)
+    G = np.asarray(grasp.grasp_matrix(con.r, con.normals, "hard_finger"))
+    np.testing.assert_allclose(G @ np.asarray(info["f_cEd"]), info["wrench"], atol=1e-8)
+    np.testing.assert_allclose(G @ np.asarray(info["f_cId"]), 0.0, atol=1e-8)
+    # a planar grasp gets planar forces: no y components
+    np.testing.assert_allclose(np.asarray(info["f_cd"]).reshape(4, 3)[:, 1], 0.0, atol=1e-9)
     # planar rows of the object wrench: K_v acts on (x, z, theta_y) of the velocity error
-    dv = np.asarray(tgt.v_od - obj.v_o)[[0, 2, 4]]
-    w = (np.asarray(obj.g_o)[[0, 2, 4]] + np.asarray(obj.B_o)[np.ix_([0, 2, 4], [0, 2, 4])]
-         @ np.asarray(tgt.vdot_od)[[0, 2, 4]] + np.array([120, 120, 4.0]) * dv
-         + np.asarray(info["h_delta"]))
-    np.testing.assert_allclose(info["wrench"], w, rtol=1e-12)
+    pl = [0, 2, 4]
+    dv = np.asarray(tgt.v_od - obj.v_o)[pl]
+    w = (np.asarray(obj.g_o)[pl] + np.asarray(obj.B_o)[np.ix_(pl, pl)]
+         @ np.asarray(tgt.vdot_od)[pl] + np.array([120, 120, 4.0]) * dv
+         + np.asarray(info["h_delta"])[pl])
+    np.testing.assert_allclose(np.asarray(info["wrench"])[pl], w, rtol=1e-12)
     # planar h_Delta: K_p dp in x-z (equal isotropic stiffness), k_o sin(dtheta) about y
     dp = np.asarray(tgt.p_od - obj.p_o)[[0, 2]]
-    np.testing.assert_allclose(info["h_delta"][:2], 3e3 * dp, rtol=1e-12)
-    np.testing.assert_allclose(info["h_delta"][2], 12 * np.sin(0.15 - 0.2), rtol=1e-12)
+    np.testing.assert_allclose(np.asarray(info["h_delta"])[[0, 2]], 3e3 * dp, rtol=1e-12)
+    np.testing.assert_allclose(info["h_delta"][4], 12 * np.sin(0.15 - 0.2), rtol=1e-12)
+    # the force term of (4.6) is the normal part of f_cd - f_c on the (x, z) rows
+    e = (np.asarray(info["f_cd"]) - np.asarray(con.f_c).reshape(-1)).reshape(4, 3)
+    nrm = np.asarray(con.normals)
+    want = 30 * (np.sum(e * nrm, 1)[:, None] * nrm)[:, [0, 2]]
+    np.testing.assert_allclose(info["p_fc"], want.reshape(-1), rtol=1e-10)
     assert tau.shape == (14,) and np.all(np.isfinite(tau))
 
 
@@ -517,11 +506,11 @@ def test_gradients_of_the_torques_wrt_every_gain_are_finite_nonzero_and_match_fd
     # central finite differences in log-gain space, one entry per gain
     for name in oi.Gains._fields:
         leaf = getattr(params, name)
-        e = jnp.zeros_like(leaf).reshape(-1).at[0].set(1e-6).reshape(leaf.shape)
+        e = jnp.zeros_like(leaf).reshape(-1).at[0].set(1e-4).reshape(leaf.shape)
         fd = (loss(params._replace(**{name: leaf + e})) -
-              loss(params._replace(**{name: leaf - e}))) / 2e-6
+              loss(params._replace(**{name: leaf - e}))) / 2e-4
         ad = np.asarray(getattr(grads, name)).reshape(-1)[0]
-        np.testing.assert_allclose(ad, fd, rtol=1e-5, atol=1e-6, err_msg=name)
+        np.testing.assert_allclose(ad, fd, rtol=1e-6, atol=1e-8, err_msg=name)
 
 
 def test_positivity_transform_round_trips_and_keeps_gains_positive():
@@ -553,8 +542,13 @@ def test_raises_if_null_space_damping_is_given_for_a_square_jacobian():
 
 
 def test_raises_if_normals_do_not_match_the_grasp_matrix():
-    G = oi.point_contact_grasp_matrix(jnp.ones((4, 3)))
+    r = jnp.array(RNG.normal(size=(4, 3)))
+    n = r / jnp.linalg.norm(r, axis=1, keepdims=True)
+    G = grasp.grasp_matrix(r, n, "hard_finger")
     with pytest.raises(InputError, match="columns of G"):
-        oi.internal_forces(G, jnp.ones((3, 3)), 10.0)
-    with pytest.raises(InputError, match=r"\(N, 3\)"):
-        oi.grasp_cost(jnp.ones((4, 2)), jnp.ones((4, 2)))
+        oi.internal_forces(G, n[:3], 10.0)
+
+
+def test_raises_if_chart_coordinates_have_the_wrong_shape():
+    with pytest.raises(InputError, match=r"\(N, 1\)"):
+        oi.virtual_forces(CHARTS["planar_ellipse"], jnp.zeros((4, 2)), jnp.eye(3))

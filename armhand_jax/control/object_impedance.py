@@ -16,8 +16,8 @@ Every function is written for one world (no batch axis) and is pure, so ``jit``,
 contact forces are the forces the fingers exert on the object (the h_c of (2.39) and (2.65));
 stacked fingertip quantities (p, pdot, f_c, ...) are ``(N * d,)`` vectors, finger after finger,
 with ``d = 3`` in space or ``d = 2`` for a planar system (coordinates x, z). A planar system
-works in the 3-D functions with its motion in the x-z plane; :data:`PLANAR_WRENCH` and
-:func:`planar_grasp_matrix` reduce the 6-D object quantities to (x, z, theta_y).
+works in the 3-D functions with its motion in the x-z plane (the object level stays 6-D, its
+out-of-plane rows decouple); :func:`control_law` then keeps the fingertips' (x, z) rows.
 
 Sign conventions that the printed equations leave open (see each docstring):
 
@@ -38,6 +38,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from armhand_jax import grasp, surfaces
+from armhand_jax.control.base import log_positive, raw_log_positive
+from armhand_jax.control.clik2 import damped_pinv, jacobian_and_rate
 from armhand_jax.errors import InputError
 from armhand_jax.spatial import mat_to_quat, skew
 
@@ -48,6 +51,55 @@ Array = jax.Array
 PLANAR_WRENCH = np.array([0, 2, 4])
 #: Coordinates of a point kept by a planar system: x, z.
 PLANAR_POINT = np.array([0, 2])
+
+
+class ObjectTerms(NamedTuple):
+    """Measured object state and the controller's nominal object model (world frame).
+
+    p_o (3,) CoG, R_o (3, 3), v_o (6,) [v; w]; B_o (6, 6), c_o = C(v_o) v_o (6,), g_o (6,) of
+    (2.65) (:func:`armhand_jax.dynamics.object_dynamics`).
+    """
+
+    p_o: Array
+    R_o: Array
+    v_o: Array
+    B_o: Array
+    c_o: Array
+    g_o: Array
+
+
+class ObjectTarget(NamedTuple):
+    """Desired object trajectory now: p_od (3,), R_od (3, 3), v_od (6,), vdot_od (6,)."""
+
+    p_od: Array
+    R_od: Array
+    v_od: Array
+    vdot_od: Array
+
+
+class ContactTerms(NamedTuple):
+    """Contacts, world frame: r (N, 3) contact points minus the object's CoG; normals (N, 3)
+    outward unit normals; f_c (N, 3) measured contact forces (fingers on the object); f_nabla
+    (N, 3) virtual forces (:func:`virtual_forces`)."""
+
+    r: Array
+    normals: Array
+    f_c: Array
+    f_nabla: Array
+
+
+class FingerTerms(NamedTuple):
+    """Joint state and the nominal manipulator model: qdot (n,); J_p (3N, n) stacked fingertip
+    position Jacobian; Jdot_qdot (3N,) (:func:`jacobian_rate_term`); B (n, n), c = C qdot (n,),
+    g (n,) of (2.39); J_c (3N, n) contact Jacobian (J_p for fingertip contacts)."""
+
+    qdot: Array
+    J_p: Array
+    Jdot_qdot: Array
+    B: Array
+    c: Array
+    g: Array
+    J_c: Array
 
 
 # --------------------------------------------------------------------------------------------
@@ -155,137 +207,92 @@ def impedance_wrench(
     return c_o + g_o + B_o @ vdot_od + K_v @ dv_o + h_delta
 
 
-def point_contact_grasp_matrix(r: Array) -> Array:
-    """Grasp matrix (6, 3N) of point contacts with friction, (2.66)-(2.67): blocks [I; S(r_i)].
-
-    r: (N, 3) contact points relative to the object's centre of gravity, world frame.
-    """
-    if len(_shape(r)) != 2 or _shape(r)[1] != 3:
-        raise InputError(f"r must have shape (N, 3) (contact points), got {_shape(r)}")
-    eye = jnp.eye(3, dtype=r.dtype)
-    blocks = jax.vmap(lambda ri: jnp.concatenate([eye, skew(ri)], axis=0))(r)  # (N, 6, 3)
-    return jnp.transpose(blocks, (1, 0, 2)).reshape(6, -1)
-
-
-def planar_grasp_matrix(G: Array) -> Array:
-    """Reduce a (6, 3N) point-contact grasp matrix to the planar (3, 2N) one of the x-z plane:
-    rows (f_x, f_z, m_y) of :data:`PLANAR_WRENCH`, columns (f_x, f_z) of each contact."""
-    if len(_shape(G)) != 2 or _shape(G)[0] != 6 or _shape(G)[1] % 3:
-        raise InputError(f"G must be a (6, 3N) point-contact grasp matrix, got {_shape(G)}")
-    n_c = _shape(G)[1] // 3
-    cols = (3 * np.arange(n_c)[:, None] + PLANAR_POINT[None, :]).reshape(-1)
-    return G[np.ix_(PLANAR_WRENCH, cols)]
-
-
-def _right_pinv(A: Array, weights: Array | None = None) -> Array:
-    """Weighted right pseudo-inverse W^-1 A^T (A W^-1 A^T)^-1 of a full-row-rank (k, m) A;
-    weights: (m,) diagonal of W (identity if None)."""
-    Ainv_w = A.T if weights is None else A.T / weights[:, None]
-    return Ainv_w @ jnp.linalg.inv(A @ Ainv_w)
-
-
-def external_forces(G: Array, wrench: Array, weights: Array | None = None) -> Array:
-    """Desired external contact forces f_cEd = G^dagger_W w (4.1), shape (m,).
-
-    G: (k, m) grasp matrix of full row rank (k = 6, or 3 planar); wrench: (k,) the bracket of
-    (4.1) (:func:`impedance_wrench`); weights: optional (m,) positive diagonal of W for the
-    weighted (consistent) right pseudo-inverse G^dagger_W = W^-1 G^T (G W^-1 G^T)^-1 of (2.70).
-    """
-    k, m = _shape(G)
-    _require("wrench", wrench, (k,), "one row of G per entry")
-    if weights is not None:
-        _require("weights", weights, (m,), "one weight per contact-force component")
-    if k > m:
-        raise InputError(f"G has more rows ({k}) than contact-force components ({m})")
-    return _right_pinv(G, weights) @ wrench
-
-
 def internal_forces(
-    G: Array, normals: Array, f_o: Array | float, weights: Array | None = None
+    G: Array, normals: Array, f_o: Array | float, weights: Array | None = None,
+    damping: float = grasp.DEFAULT_DAMPING,
 ) -> Array:
-    """Desired internal contact forces of 4.2.1, f_cId = -f_o N(G) n, shape (N d,).
+    """Desired internal contact forces of 4.2.1, f_cId = -f_o N(G) n, shape (3N,).
 
-    N(G) = I - G^dagger_W G is the null projector of the grasp matrix; ``normals`` (N, d) are the
-    outward unit normals (d = 3, or 2 planar) so -n points into the object: a positive f_o
-    squeezes. G f_cId = 0 (no net wrench on the object); at a unit frictionless equilibrium
-    (sum n_i = 0, sum r_i x n_i = 0) f_cId = -f_o n exactly.
+    N(G) = I - G^dagger_W G is the null projector of the (6, 3N) hard-finger grasp matrix
+    (:func:`armhand_jax.grasp.null_space_projector`); ``normals`` (N, 3) are the outward unit
+    normals, so -n points into the object and a positive f_o squeezes (the thesis writes f_o N(G)
+    n with the opposite sign convention of the normal). G f_cId = 0: no net wrench on the object;
+    at a unit frictionless equilibrium (sum n_i = 0, sum r_i x n_i = 0) f_cId = -f_o n exactly.
     """
-    k, m = _shape(G)
-    if len(_shape(normals)) != 2 or _shape(normals)[0] * _shape(normals)[1] != m:
+    m = _shape(G)[1] if len(_shape(G)) == 2 else -1
+    if len(_shape(normals)) != 2 or _shape(normals)[1] != 3 or 3 * _shape(normals)[0] != m:
         raise InputError(
-            f"normals must have shape (N, d) with N*d = {m} (the columns of G), "
+            f"normals must have shape (N, 3) with 3N = {m} (the columns of G), "
             f"got {_shape(normals)}"
         )
     n_in = -jnp.reshape(normals, (-1,))
-    P = _right_pinv(G, weights)
-    return f_o * (n_in - P @ (G @ n_in))
+    return f_o * (grasp.null_space_projector(G, weights, damping) @ n_in)
 
 
-# --------------------------------------------------------------------------------------------
-# grasp quality: cost U (4.8) of the residuals (3.35), virtual forces (4.3)-(4.4)
-# --------------------------------------------------------------------------------------------
+def desired_contact_forces(
+    obj: ObjectTerms,
+    target: ObjectTarget,
+    r: Array,
+    normals: Array,
+    K_v: Array,
+    K_p: Array,
+    K_o: Array,
+    f_o: Array | float,
+    weights: Array | None = None,
+    damping: float = grasp.DEFAULT_DAMPING,
+) -> dict[str, Array]:
+    """Object level of the controller: (4.1) and the internal forces of 4.2.1.
 
+    f_cEd = G^dagger_W (C(v_o) v_o + g_o + B_o vdot_od + K_v dv_o + h_Delta) with the hard-finger
+    grasp matrix G(r) (6, 3N) of (2.67) and its (weighted, Tikhonov-``damping``-ed) right
+    pseudo-inverse (:func:`armhand_jax.grasp.external_forces`); f_cId of :func:`internal_forces`.
+    With the exact object model and exact force tracking, (2.65) then gives the impedance (4.2)
+    B_o dvdot_o + K_v dv_o + h_Delta = h_e.
 
-def frictionless_residuals(r: Array, normals: Array) -> tuple[Array, Array]:
-    """Unit frictionless force and moment residuals (eps_f, eps_m) of (3.35).
-
-    eps_f = 1/2 |sum n_i|^2, eps_m = 1/2 |sum r_i x n_i|^2; r: (N, 3) contact points relative to
-    the object's centre of gravity, normals: (N, 3) unit normals, both in one frame (the
-    residuals do not depend on which).
+    r: (N, 3) contact points minus the object's CoG, normals: (N, 3) outward, world frame;
+    K_v (6, 6), K_p, K_o (3, 3) in the frames of :func:`elastic_wrench`.
+    Returns dict(h_delta (6,), wrench (6,), G (6, 3N), f_cEd (3N,), f_cId (3N,)).
     """
-    f = jnp.sum(normals, axis=0)
-    m = jnp.sum(jnp.cross(r, normals), axis=0)
-    return 0.5 * jnp.dot(f, f), 0.5 * jnp.dot(m, m)
+    h_delta = elastic_wrench(obj.p_o, obj.R_o, target.p_od, target.R_od, K_p, K_o)
+    wrench = impedance_wrench(obj.B_o, obj.c_o, obj.g_o, target.vdot_od,
+                              target.v_od - obj.v_o, h_delta, K_v)
+    G = grasp.grasp_matrix(r, normals, "hard_finger")
+    f_cEd = grasp.external_forces(G, wrench, weights, damping)
+    f_cId = internal_forces(G, normals, f_o, weights, damping)
+    return dict(h_delta=h_delta, wrench=wrench, G=G, f_cEd=f_cEd, f_cId=f_cId)
 
 
-def grasp_cost(r: Array, normals: Array) -> Array:
-    """Grasp-quality cost U (4.8): exp(1/2 rho_f + 1/2 rho_m / |r|^2) - 1, a scalar >= 0.
+def chart_contacts(chart: surfaces.Chart, xi: Array, R_o: Array) -> tuple[Array, Array, Array]:
+    """Contacts on an object surface chart, world frame: (r (N, 3), n (N, 3), dn_dr (N, 3, 3)).
 
-    rho_f = 2 eps_f = |sum n_i|^2 and rho_m = 2 eps_m = |sum r_i x n_i|^2 are the residuals of
-    (3.35) ((4.9) as printed reads n_i^T n_i, which is the constant N); |r|^2 = sum |r_i|^2 over
-    the stacked contact vector makes the moment term dimensionless. r, normals: (N, 3).
+    r_j = R_o c(xi_j) (the chart's origin is taken at the object's CoG), n_j = R_o n(xi_j) the
+    outward normal and dn_dr_j = R_o E S E^T R_o^T the Weingarten map (E: the orthonormal tangent
+    basis of the Gauss frame, S: the chart's shape operator), the derivative of the normal along
+    the surface that the surface gradient (4.4) needs. xi: (N, dim) chart coordinates.
     """
-    if len(_shape(r)) != 2 or _shape(r)[1] != 3 or _shape(normals) != _shape(r):
-        raise InputError(
-            f"r and normals must both have shape (N, 3), got {_shape(r)} and {_shape(normals)}"
-        )
-    eps_f, eps_m = frictionless_residuals(r, normals)
-    r2 = jnp.sum(r * r)
-    r2 = jnp.where(r2 > 1e-12, r2, 1.0)  # r = 0 only for contacts at the CoG: no moment term
-    return jnp.expm1(eps_f + eps_m / r2)
+    if len(_shape(xi)) != 2 or _shape(xi)[1] != chart.dim:
+        raise InputError(f"xi must have shape (N, {chart.dim}) for {chart!r}, got {_shape(xi)}")
+
+    def one(x):
+        E = chart.gauss_frame(x)[:, : chart.dim]
+        W = E @ chart.curvature(x) @ E.T
+        return R_o @ chart.point(x), R_o @ chart.normal(x), R_o @ W @ R_o.T
+
+    return jax.vmap(one)(xi)
 
 
-def virtual_forces(
-    surface: Callable[[Array], tuple[Array, Array]],
-    xi: Array,
-    cost: Callable[[Array, Array], Array] = grasp_cost,
-) -> tuple[Array, Array]:
-    """Virtual forces f_nabla = -nabla_r U (4.3), (4.4), in the surface's (object) frame.
+def virtual_forces(chart: surfaces.Chart, xi: Array, R_o: Array) -> tuple[Array, Array]:
+    """Virtual forces f_nabla = -nabla_r U (4.3)-(4.4) on a chart, world frame, and U (4.8).
 
-    surface(xi_j) -> (r_j (3,), n_j (3,)): a chart of the object surface (point and outward unit
-    normal as functions of its k = 1 or 2 parameters; Appendix B.1 writes u_j, v_j); xi: (N, k)
-    the contacts' parameters; cost(r, n) -> U, :func:`grasp_cost` by default.
-
-    The gradient with respect to the contact points is the surface gradient
-    nabla_r U_j = T_j (T_j^T T_j)^-1 dU/dxi_j with T_j = dr_j/dxi_j (3, k), which for an
-    orthogonal chart (u_hat . v_hat = 0, as (4.4) and (B.6) assume) is exactly
-    (1/h_u) dU/du u_hat + (1/h_v) dU/dv v_hat of (4.4); it lies in each tangent plane.
-
-    Returns (f_nabla (N, 3), U ()).
+    The surface gradient of the grasp cost U (:func:`armhand_jax.grasp.grasp_cost`, with the
+    residuals of (3.35)) at the contacts xi (N, dim) of ``chart`` on the object rotated by R_o;
+    computed by :func:`armhand_jax.grasp.virtual_forces` with the Weingarten map of
+    :func:`chart_contacts`. It lies in the tangent planes, and for every chart direction
+    dU/dxi_j = (dr_j/dxi_j)^T nabla_r U_j; for an orthogonal chart it is (4.4) as printed,
+    (1/h_u) dU/du u_hat + (1/h_v) dU/dv v_hat. Returns (f_nabla (N, 3), U ()).
     """
-    if len(_shape(xi)) != 2:
-        raise InputError(f"xi must have shape (N, k) (surface parameters), got {_shape(xi)}")
-
-    def u_of_xi(x):
-        r, n = jax.vmap(surface)(x)
-        return cost(r, n)
-
-    U, dU = jax.value_and_grad(u_of_xi)(xi)  # dU: (N, k)
-    T = jax.vmap(jax.jacfwd(lambda x: surface(x)[0]))(xi)  # (N, 3, k)
-    metric = jnp.einsum("nik,nil->nkl", T, T)  # (N, k, k) first fundamental form
-    coef = jnp.linalg.solve(metric, dU[..., None])[..., 0]  # (N, k)
-    grad_r = jnp.einsum("nik,nk->ni", T, coef)
-    return -grad_r, U
+    r, n, dn_dr = chart_contacts(chart, xi, R_o)
+    return grasp.virtual_forces(r, n, dn_dr), grasp.grasp_cost(r, n)
 
 
 # --------------------------------------------------------------------------------------------
@@ -312,9 +319,7 @@ def force_error_term(normals: Array, f_cd: Array, f_c: Array, k_fc: Array | floa
     m = int(np.prod(_shape(normals)))
     _require("f_cd", f_cd, (m,), "stacked contact forces, N*d")
     _require("f_c", f_c, (m,), "stacked contact forces, N*d")
-    n = normals
-    e = jnp.reshape(f_cd - f_c, n.shape)
-    return k_fc * jnp.reshape(n * jnp.sum(n * e, axis=-1, keepdims=True), (-1,))
+    return k_fc * (normal_projector(normals) @ (f_cd - f_c))
 
 
 def virtual_force_term(f_nabla: Array, k_fnabla: Array | float) -> Array:
@@ -327,18 +332,11 @@ def virtual_force_term(f_nabla: Array, k_fnabla: Array | float) -> Array:
 
 
 def jacobian_rate_term(jac: Callable[[Array], Array], q: Array, qdot: Array) -> Array:
-    """Jdot_p(q, qdot) qdot (m,) of (4.6): the jvp of q -> J_p(q) along qdot, applied to qdot.
-
-    jac(q) -> (m, n) Jacobian; no finite differences (exact to rounding).
-    """
-    _, Jdot = jax.jvp(jac, (q,), (qdot,))
+    """Jdot_p(q, qdot) qdot (m,) of (4.6): the jvp of q -> J_p(q) along qdot
+    (:func:`~armhand_jax.control.clik2.jacobian_and_rate`), applied to qdot. jac(q) -> (m, n);
+    no finite differences (exact to rounding)."""
+    _, Jdot = jacobian_and_rate(jac, q, qdot)
     return Jdot @ qdot
-
-
-def _dls_pinv(J: Array, damping: float) -> Array:
-    """Right (damped least-squares) pseudo-inverse J^T (J J^T + lambda^2 I)^-1 of (m, n) J."""
-    m = J.shape[0]
-    return J.T @ jnp.linalg.inv(J @ J.T + (damping**2) * jnp.eye(m, dtype=J.dtype))
 
 
 def direct_force_acceleration(
@@ -392,7 +390,7 @@ def direct_force_acceleration(
     a = (K_pf * p_f - K_d * pdot) / M_d - Jdot_qdot  # task acceleration, (m,)
     if m == n and damping == 0.0:
         return jnp.linalg.solve(J_p, a)
-    J_pinv = _dls_pinv(J_p, damping)
+    J_pinv = damped_pinv(J_p, damping)
     y = J_pinv @ a
     if K_q0 is not None:
         null = jnp.eye(n, dtype=J_p.dtype) - J_pinv @ J_p
@@ -447,90 +445,54 @@ class Gains(NamedTuple):
     K_q0: Array
 
 
-def default_gains(n_fingers: int = 4, planar: bool = True, K_q0: float = 10.0) -> Gains:
+def default_gains(n_fingers: int = 4, planar: bool = True, K_q0: float = 10.0,
+                  dtype=None) -> Gains:
     """The gains of the case studies of 4.2: M_d = I, K_d = 900 I, K_pf = 800 I,
     k_fc = k_fnabla = 30, K_v = diag(120, 120, 4), K_p = 3e3 I_2, k_o = 12, f_o = 10 N.
 
     The thesis gives no null-space damping K_q0 for (4.7); ``K_q0`` (1/s) is this package's
     choice. Spatial (``planar=False``) defaults repeat the planar values per axis.
     """
-    f = jnp.ones((n_fingers,))
+    dt = dtype or jnp.result_type(float)
+    arr = lambda x: jnp.asarray(x, dtype=dt)  # noqa: E731
+    f = jnp.ones((n_fingers,), dtype=dt)
     if planar:
-        K_v, K_p, K_o = jnp.array([120.0, 120.0, 4.0]), jnp.full((2,), 3e3), jnp.array([12.0])
+        K_v, K_p, K_o = arr([120.0, 120.0, 4.0]), arr([3e3, 3e3]), arr([12.0])
     else:
-        K_v = jnp.array([120.0] * 3 + [4.0] * 3)
-        K_p, K_o = jnp.full((3,), 3e3), jnp.full((3,), 12.0)
-    return Gains(M_d=f, K_d=900.0 * f, K_pf=800.0 * f, k_fc=jnp.array(30.0),
-                 k_fnabla=jnp.array(30.0), K_v=K_v, K_p=K_p, K_o=K_o, f_o=jnp.array(10.0),
-                 K_q0=jnp.array(K_q0))
+        K_v, K_p, K_o = arr([120.0] * 3 + [4.0] * 3), arr([3e3] * 3), arr([12.0] * 3)
+    return Gains(M_d=f, K_d=900.0 * f, K_pf=800.0 * f, k_fc=arr(30.0), k_fnabla=arr(30.0),
+                 K_v=K_v, K_p=K_p, K_o=K_o, f_o=arr(10.0), K_q0=arr(K_q0))
 
 
 def gains_to_params(gains: Gains) -> Gains:
     """Unconstrained parameters of the gains for gradient tuning: params = log(gains).
 
-    The positivity transform is gains = exp(params) (:func:`params_to_gains`); a gradient step
-    on params is a relative change of every gain, and no step can make a gain non-positive.
+    The positivity transform is gains = exp(params) (:func:`params_to_gains`, the
+    :func:`~armhand_jax.control.base.log_positive` transform): a gradient step on params is a
+    relative change of every gain (they span 4 to 3000), and no step makes a gain non-positive.
     """
-    return jax.tree.map(jnp.log, gains)
+    return jax.tree.map(raw_log_positive, gains)
 
 
 def params_to_gains(params: Gains) -> Gains:
     """Gains from unconstrained parameters: gains = exp(params), see :func:`gains_to_params`."""
-    return jax.tree.map(jnp.exp, params)
-
-
-class ObjectTerms(NamedTuple):
-    """Measured object state and the controller's nominal object model (world frame).
-
-    p_o (3,), R_o (3, 3), v_o (6,) [v; w]; B_o (6, 6), c_o = C(v_o) v_o (6,), g_o (6,) of (2.65).
-    """
-
-    p_o: Array
-    R_o: Array
-    v_o: Array
-    B_o: Array
-    c_o: Array
-    g_o: Array
-
-
-class ObjectTarget(NamedTuple):
-    """Desired object trajectory now: p_od (3,), R_od (3, 3), v_od (6,), vdot_od (6,)."""
-
-    p_od: Array
-    R_od: Array
-    v_od: Array
-    vdot_od: Array
-
-
-class ContactTerms(NamedTuple):
-    """Contacts, world frame: r (N, 3) contact points minus the object's CoG; normals (N, 3)
-    outward unit normals; f_c (N, 3) measured contact forces (fingers on the object); f_nabla
-    (N, 3) virtual forces (:func:`virtual_forces`, rotated to the world frame)."""
-
-    r: Array
-    normals: Array
-    f_c: Array
-    f_nabla: Array
-
-
-class FingerTerms(NamedTuple):
-    """Joint state and the nominal manipulator model: qdot (n,); J_p (3N, n) stacked fingertip
-    position Jacobian; Jdot_qdot (3N,) (:func:`jacobian_rate_term`); B (n, n), c = C qdot (n,),
-    g (n,) of (2.39); J_c (3N, n) contact Jacobian (J_p for fingertip contacts)."""
-
-    qdot: Array
-    J_p: Array
-    Jdot_qdot: Array
-    B: Array
-    c: Array
-    g: Array
-    J_c: Array
+    return jax.tree.map(log_positive, params)
 
 
 def _diag_embed(values: Array, idx: np.ndarray, size: int) -> Array:
     """A (size,) diagonal with ``values`` at ``idx`` and ones elsewhere (out-of-plane entries of
     a planar gain: they meet only zero errors and rows the planar reduction drops)."""
     return jnp.ones((size,), dtype=values.dtype).at[idx].set(values)
+
+
+def impedance_matrices(gains: Gains, planar: bool) -> tuple[Array, Array, Array]:
+    """(K_v (6, 6), K_p (3, 3), K_o (3, 3)) of (4.1) from the diagonal gains; a planar system's
+    (x, z, theta_y) gains are embedded in the 6-D matrices (unit out-of-plane entries)."""
+    if planar:
+        return (jnp.diag(_diag_embed(gains.K_v, PLANAR_WRENCH, 6)),
+                jnp.diag(_diag_embed(gains.K_p, PLANAR_POINT, 3)),
+                jnp.diag(_diag_embed(gains.K_o, np.array([1]), 3)))
+    return jnp.diag(gains.K_v), jnp.diag(gains.K_p), jnp.diag(gains.K_o)
 
 
 def control_law(
@@ -541,56 +503,44 @@ def control_law(
     fingers: FingerTerms,
     planar: bool = False,
     damping: float = 0.0,
+    grasp_damping: float = grasp.DEFAULT_DAMPING,
 ) -> tuple[Array, dict[str, Array]]:
     """Joint torques (n,) of the chapter 4 controller, (4.1)-(4.7), and its intermediate values.
 
-    (4.1) gives the desired external forces f_cEd, 4.2.1 the internal ones f_cId; their sum
-    f_cd is tracked along the normals by the direct force law (4.5)-(4.6) (its redundant form
-    (4.7) when J_p has more columns than rows), together with the virtual forces f_nabla.
-    ``planar`` (static) reduces the object to (x, z, theta_y) and each fingertip to (x, z), with
-    the planar gain shapes of :class:`Gains`; ``damping`` (static) is the lambda of
-    :func:`direct_force_acceleration`.
+    (4.1) gives the desired external forces f_cEd, 4.2.1 the internal ones f_cId
+    (:func:`desired_contact_forces`); their sum f_cd is tracked along the normals by the direct
+    force law (4.5)-(4.6) (its redundant form (4.7) when J_p has more columns than rows),
+    together with the virtual forces f_nabla. The object level is computed in 6-D; ``planar``
+    (static) then keeps each fingertip's (x, z) rows, the planar gain shapes of :class:`Gains`
+    apply. ``damping`` (static) is the lambda of :func:`direct_force_acceleration`,
+    ``grasp_damping`` that of the grasp pseudo-inverse.
 
-    Returns (tau, info) with info: h_delta, wrench (the bracket of (4.1)), f_cEd, f_cId, f_cd,
-    p_fc, p_fnabla, y, all in the reduced coordinates when planar.
+    Returns (tau, info) with info: h_delta (6,), wrench (6,), f_cEd, f_cId, f_cd (3N,), p_fc,
+    p_fnabla (N d,), y (n,).
     """
     N = _shape(contacts.r)[0]
-    dof = 2 if planar else 3
-    if planar:
-        K_p = jnp.diag(_diag_embed(gains.K_p, np.array([0, 2]), 3))
-        K_o = jnp.diag(_diag_embed(gains.K_o, np.array([1]), 3))
-        K_v = jnp.diag(_diag_embed(gains.K_v, PLANAR_WRENCH, 6))
-    else:
-        K_p, K_o, K_v = jnp.diag(gains.K_p), jnp.diag(gains.K_o), jnp.diag(gains.K_v)
+    K_v, K_p, K_o = impedance_matrices(gains, planar)
+    obj_level = desired_contact_forces(obj, target, contacts.r, contacts.normals, K_v, K_p, K_o,
+                                       gains.f_o, damping=grasp_damping)
+    f_cd = obj_level["f_cEd"] + obj_level["f_cId"]
 
-    h_delta = elastic_wrench(obj.p_o, obj.R_o, target.p_od, target.R_od, K_p, K_o)
-    wrench = impedance_wrench(obj.B_o, obj.c_o, obj.g_o, target.vdot_od, target.v_od - obj.v_o,
-                              h_delta, K_v)
-    G = point_contact_grasp_matrix(contacts.r)
-    rows = np.arange(3 * N)
-    normals, f_c, f_nabla = contacts.normals, contacts.f_c, contacts.f_nabla
-    if planar:
-        G = planar_grasp_matrix(G)
-        h_delta, wrench = h_delta[PLANAR_WRENCH], wrench[PLANAR_WRENCH]
-        rows = (3 * np.arange(N)[:, None] + PLANAR_POINT[None, :]).reshape(-1)
-        normals, f_c, f_nabla = (x[:, PLANAR_POINT] for x in (normals, f_c, f_nabla))
-
-    f_cEd = external_forces(G, wrench)
-    f_cId = internal_forces(G, normals, gains.f_o)
-    f_cd = f_cEd + f_cId
-    p_fc = force_error_term(normals, f_cd, jnp.reshape(f_c, (-1,)), gains.k_fc)
-    p_fnabla = virtual_force_term(f_nabla, gains.k_fnabla)
+    dims = PLANAR_POINT if planar else np.arange(3)
+    rows = (3 * np.arange(N)[:, None] + dims[None, :]).reshape(-1)
+    normals = contacts.normals[:, dims]
+    f_c = jnp.reshape(contacts.f_c, (-1,))[rows]
+    p_fc = force_error_term(normals, f_cd[rows], f_c, gains.k_fc)
+    p_fnabla = virtual_force_term(contacts.f_nabla[:, dims], gains.k_fnabla)
 
     J_p = fingers.J_p[rows]
     m, n = _shape(J_p)
-    per_coord = lambda g: jnp.repeat(g, dof)  # noqa: E731  (N,) -> (N d,)
+    per_coord = lambda g: jnp.repeat(g, len(dims))  # noqa: E731  (N,) -> (N d,)
     y = direct_force_acceleration(
         J_p, fingers.Jdot_qdot[rows], fingers.qdot, p_fc + p_fnabla,
         per_coord(gains.M_d), per_coord(gains.K_d), per_coord(gains.K_pf),
         K_q0=gains.K_q0 if m < n else None, damping=damping,
     )
-    tau = direct_force_torques(fingers.B, fingers.c, fingers.g, y, fingers.J_c[rows],
-                               jnp.reshape(f_c, (-1,)))
-    info = dict(h_delta=h_delta, wrench=wrench, f_cEd=f_cEd, f_cId=f_cId, f_cd=f_cd, p_fc=p_fc,
+    tau = direct_force_torques(fingers.B, fingers.c, fingers.g, y, fingers.J_c[rows], f_c)
+    info = dict(h_delta=obj_level["h_delta"], wrench=obj_level["wrench"],
+                f_cEd=obj_level["f_cEd"], f_cId=obj_level["f_cId"], f_cd=f_cd, p_fc=p_fc,
                 p_fnabla=p_fnabla, y=y)
     return tau, info
