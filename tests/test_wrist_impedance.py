@@ -247,3 +247,127 @@ def test_quintic_pose_is_rest_to_rest_and_its_rates_are_derivatives():
         np.testing.assert_allclose(np.asarray(s0.v[3:]), [W[2, 1], W[0, 2], W[1, 0]], atol=1e-7)
         np.testing.assert_allclose(np.asarray(s0.vdot), np.asarray(sp.v - sm.v) / (2 * h),
                                    atol=1e-6)
+
+
+# ---------------------------------------------------------------------------------------------
+# h_comp against MuJoCo: inverse dynamics of the floating hand, and the wrist F/T sensor
+# ---------------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def seven_arm():
+    from worlds import SEVEN_ARM_SPEC, SEVEN_ARM_XML
+
+    from armhand_jax import System
+
+    xml = SEVEN_ARM_XML.replace(
+        "</mujoco>", '<sensor><force name="wrist_f" site="palm_site"/>'
+        '<torque name="wrist_t" site="palm_site"/></sensor></mujoco>')
+    return System.from_mjcf(xml, SEVEN_ARM_SPEC)
+
+
+_static_comp = jax.jit(lambda s, q, p, f: wi.wrist_compensation(s, "arm", q, p, f))
+
+
+def _palm_and_tips(system, q):
+    import mujoco
+
+    m = system.mj_model
+    d = mujoco.MjData(m)
+    d.qpos[:] = np.asarray(system.qpos(jnp.asarray(q)))
+    mujoco.mj_kinematics(m, d)
+    b = system.arms[0].palm_body_id
+    return d.xpos[b].copy(), d.xquat[b].copy(), d.xmat[b].reshape(3, 3).copy(), \
+        d.site_xpos[system.tip_site_ids].copy()
+
+
+def test_dynamic_h_comp_equals_mujoco_inverse_dynamics_of_the_floating_hand(seven_arm):
+    import mujoco
+    from worlds import FLOATING_HAND_XML
+
+    system = seven_arm
+    rng = np.random.default_rng(7)
+    n = system.n
+    q = rng.uniform(-0.8, 0.8, n)
+    qd, qdd = rng.normal(size=n), rng.normal(size=n) * 3
+    v_a = rng.normal(size=6) * np.array([0.3, 0.3, 0.3, 1.0, 1.0, 1.0])
+    a_a = rng.normal(size=6) * np.array([2.0, 2, 2, 5, 5, 5])
+    f_c = rng.normal(size=(3, 3)) * 4.0
+    p_a, quat_a, R_a, tips = _palm_and_tips(system, q)
+    ours = np.asarray(jax.jit(wi.wrist_compensation, static_argnums=1)(
+        system, "arm", jnp.asarray(q), jnp.asarray(tips), jnp.asarray(f_c), jnp.asarray(qd),
+        jnp.asarray(qdd), jnp.asarray(v_a), jnp.asarray(a_a)))
+    ours_static = np.asarray(_static_comp(system, jnp.asarray(q), jnp.asarray(tips),
+                                          jnp.asarray(f_c)))
+
+    mf = mujoco.MjModel.from_xml_string(FLOATING_HAND_XML)
+    df = mujoco.MjData(mf)
+
+    def floating_wrench(vel, acc, qd_f, qdd_f):
+        df.qpos[:3], df.qpos[3:7] = p_a, quat_a
+        df.qvel[:] = 0
+        df.qacc[:] = 0
+        df.qvel[:3], df.qvel[3:6] = vel[:3], R_a.T @ vel[3:]
+        df.qacc[:3], df.qacc[3:6] = acc[:3], R_a.T @ acc[3:]
+        for f in system.fingers:
+            for j, name in zip(f.q_index, f.joints, strict=True):
+                jid = mujoco.mj_name2id(mf, mujoco.mjtObj.mjOBJ_JOINT, name)
+                df.qpos[mf.jnt_qposadr[jid]] = q[j]
+                df.qvel[mf.jnt_dofadr[jid]] = qd_f[j]
+                df.qacc[mf.jnt_dofadr[jid]] = qdd_f[j]
+        mujoco.mj_inverse(mf, df)
+        Q = df.qfrc_inverse.copy()
+        for f, fc in zip(system.fingers, f_c, strict=True):  # contact forces through J_c^T
+            sid = mujoco.mj_name2id(mf, mujoco.mjtObj.mjOBJ_SITE, f.tip)
+            jp = np.zeros((3, mf.nv))
+            mujoco.mj_jacSite(mf, df, jp, None, sid)
+            Q += jp.T @ fc
+        return -np.concatenate([Q[:3], R_a @ Q[3:6]])  # the hand's wrench on the arm
+
+    ref = floating_wrench(v_a, a_a, qd, qdd)
+    np.testing.assert_allclose(ours, ref, atol=1e-9)
+    ref_static = floating_wrench(np.zeros(6), np.zeros(6), np.zeros(n), np.zeros(n))
+    np.testing.assert_allclose(ours_static, ref_static, atol=1e-9)
+    assert np.linalg.norm(ref - ref_static) > 0.1  # the dynamic terms matter here
+    with pytest.raises(InputError, match="dynamic h_comp"):
+        wi.wrist_compensation(system, "arm", jnp.asarray(q), jnp.asarray(tips),
+                              jnp.asarray(f_c), qd=jnp.asarray(qd))
+
+
+def test_static_h_comp_predicts_the_wrist_sensor_reading_through_the_sim_sensors(seven_arm):
+    import mujoco
+
+    from armhand_jax.sim import sensors
+
+    system = seven_arm
+    m = system.mj_model
+    d = mujoco.MjData(m)
+    rng = np.random.default_rng(11)
+    q = rng.uniform(-0.8, 0.8, system.n)
+    d.qpos[:] = np.asarray(system.qpos(jnp.asarray(q)))
+    mujoco.mj_forward(m, d)
+    tips = d.site_xpos[system.tip_site_ids].copy()
+    f_c = rng.normal(size=(3, 3)) * 4.0  # forces of the fingers on an object
+    # The object pushes back on the fingertips: -f_c at the tip points.
+    for f, fc, p in zip(system.fingers, f_c, tips, strict=True):
+        b = f.tip_body_id
+        d.xfrc_applied[b, :3] = -fc
+        d.xfrc_applied[b, 3:] = np.cross(p - d.xipos[b], -fc)
+    # Hold the arm and hand still (qacc = 0): cancel bias and applied forces in joint space.
+    qfrc_x = np.zeros(m.nv)
+    for f, fc, p in zip(system.fingers, f_c, tips, strict=True):
+        jp = np.zeros((3, m.nv))
+        mujoco.mj_jac(m, d, jp, None, p, f.tip_body_id)
+        qfrc_x += jp.T @ -fc
+    hand_arm = np.r_[system.dof_adr, m.jnt_dofadr[system.fingers[2].pad_joint_id]]
+    d.qfrc_applied[hand_arm] = (d.qfrc_bias - qfrc_x)[hand_arm]
+    mujoco.mj_forward(m, d)
+    assert np.max(np.abs(d.qacc[hand_arm])) < 1e-9
+    sm = sensors.sensor_model(system, noise=sensors.Noise(enabled=False))
+    obs = sensors.truth(sm, sensors.raw_from_mujoco(sm, m, d), 0.0)
+    h_a = -np.asarray(obs.wrist_wrench[0])  # the sensor reads the arm's wrench on the hand
+    h_comp = np.asarray(_static_comp(system, jnp.asarray(q), jnp.asarray(tips),
+                                     jnp.asarray(f_c)))
+    np.testing.assert_allclose(h_comp, h_a, atol=1e-8)
+    # and the filter input vanishes: nothing but the modelled hand and contacts acts
+    np.testing.assert_allclose(np.asarray(wi.interaction_wrench(jnp.asarray(h_a),
+                                                                jnp.asarray(h_comp))), 0,
+                               atol=1e-8)

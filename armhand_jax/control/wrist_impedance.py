@@ -229,6 +229,46 @@ def quintic_pose(t: Array, t0: float, duration: float, p0: Array, quat0: Array, 
     )
 
 
+
+# ----------------------------------------------------------------------------------------------
+# Static compensation with the estimated contact forces, (5.3) + (5.5) / dynamic (2.52) + (5.4)
+# ----------------------------------------------------------------------------------------------
+def wrist_compensation(system, arm, q: Array, contact_points: Array, contact_forces: Array,
+                       qd: Array | None = None, qdd: Array | None = None,
+                       palm_twist: Array | None = None, palm_accel: Array | None = None,
+                       qpos_ref: Array | None = None) -> Array:
+    """h_comp (6,): the wrist wrench the hand's model predicts, (2.64) sign (hand on arm).
+
+    Static form (5.3) when ``qd``, ``qdd``, ``palm_twist``, ``palm_accel`` are all None: the
+    hand's weight and the contact forces; otherwise the dynamic form through the floating-base
+    hand model (2.52) (:func:`armhand_jax.dynamics.wrist_wrench`, (L_a L_a^T)^-1 L_a H_7 xi_x
+    evaluated in twist coordinates).
+
+    Args:
+      system: the controller's nominal system; arm: name or index.
+      q: (n,) joints (the arm's fix the palm orientation, the fingers' the hand shape).
+      contact_points: (N_a, 3) world contact points of the arm's fingers.
+      contact_forces: (N_a, 3) forces the fingers exert on the object (e.g.
+        :func:`contact_force_estimate`, Remark 3), world frame.
+      qd, qdd: (n,) joint velocities/accelerations (finger entries used), dynamic form only.
+      palm_twist, palm_accel: (6,) wrist twist and its derivative, world frame, dynamic form.
+
+    Returns:
+      (6,) [force; moment about the palm origin], world frame.
+    """
+    from armhand_jax import dynamics
+
+    h_c = contact_wrenches(contact_forces)
+    dyn = (qd, qdd, palm_twist, palm_accel)
+    if all(x is None for x in dyn):
+        return dynamics.wrist_wrench_static(system, arm, q, h_c, contact_points, qpos_ref)
+    if any(x is None for x in dyn):
+        raise InputError("the dynamic h_comp needs qd, qdd, palm_twist and palm_accel; pass "
+                         "none of them for the static form (5.3)")
+    return dynamics.wrist_wrench(system, arm, q, qd, qdd, palm_twist, palm_accel, h_c,
+                                 contact_points, qpos_ref)
+
+
 __all__ = [
     "ImpedanceGains",
     "WristReference",
@@ -244,4 +284,5 @@ __all__ = [
     "select_axes",
     "shift_wrench",
     "stiffness_wrench",
+    "wrist_compensation",
 ]
