@@ -69,6 +69,10 @@ def contact_dim(contact: str, valid=CONTACT_TYPES) -> int:
     """
     if not isinstance(contact, str) or contact not in valid:
         shown = ", ".join(repr(v) for v in closest_first(str(contact), valid))
+        if contact == "rigid":
+            raise InputError("contact type 'rigid' has no cone or closure test here (a welded "
+                             f"contact restrains the object by itself); valid contact types: "
+                             f"{shown}")
         raise InputError(f"unknown contact type {contact!r}; valid contact types: {shown}")
     return CONTACT_TYPES[contact]
 
@@ -148,17 +152,24 @@ def contact_frame(n_i: Array) -> Array:
     """(3,) outward unit normal -> (3, 3) rotation R_c = [t k n] of the contact frame.
 
     Columns: two tangent unit vectors t, k and the normal n (the Z axis of Sigma_c, thesis
-    2.3), right-handed. Built with the branchless basis of Duff et al. (2017): smooth
-    except across the plane n_z = 0 where the tangent pair jumps, with a finite gradient for
-    every unit n (the divisor 1 + |n_z| never vanishes). Quantities that do not depend on
-    how the tangent pair is rotated about n (cones, grasp matrices) are smooth everywhere.
+    2.3), right-handed: t = e_y x n / |e_y x n| and k = n x t. No tangent field on the
+    sphere is continuous everywhere; this one is smooth except at the two poles n = +-e_y,
+    where it switches (double-``where``) to e_z as reference, so its gradient is finite for
+    every unit n (up to about 1e6 within 1e-6 of a pole). For planar worlds in the x-z plane
+    (hinge axes along y, as in the case studies) t lies in the plane and k = e_y. Quantities
+    that do not depend on how the tangent pair is rotated about n (exact cones, grasp
+    matrices) are smooth everywhere.
     """
     x, y, z = n_i[0], n_i[1], n_i[2]
-    s = jnp.where(z >= 0, 1.0, -1.0).astype(n_i.dtype)
-    a = -1.0 / (s + z)
-    b = x * y * a
-    t = jnp.stack([1.0 + s * x * x * a, s * b, -s * x])
-    k = jnp.stack([b, s + y * y * a, -y])
+    zero = jnp.zeros_like(x)
+    c_y = jnp.stack([z, zero, -x])  # e_y x n
+    c_z = jnp.stack([-y, x, zero])  # e_z x n, used near n = +-e_y
+    s_y = z * z + x * x
+    near_pole = s_y <= 1e-12
+    c = jnp.where(near_pole, c_z, c_y)
+    s = jnp.where(near_pole, x * x + y * y, s_y)
+    t = c / jnp.sqrt(jnp.where(s > 0, s, 1.0))
+    k = jnp.cross(n_i, t)
     return jnp.stack([t, k, n_i], axis=1)
 
 

@@ -117,8 +117,8 @@ def test_contact_frame_is_a_rotation_with_z_along_the_normal(v):
     np.testing.assert_allclose(R[:, 2], n, atol=1e-15)
 
 
-@pytest.mark.parametrize("n", [[0, 0, 1], [0, 0, -1], [1, 0, 0], [0, -1, 0],
-                               [0, 0.6, -0.8], [0.6, 0.0, 1e-17]])
+@pytest.mark.parametrize("n", [[0, 0, 1], [0, 0, -1], [1, 0, 0], [0, -1, 0], [0, 1, 0],
+                               [1e-7, 1, 0], [0, 0.6, -0.8], [0.6, 0.0, 1e-17]])
 def test_contact_frame_gradient_is_finite_for_every_unit_normal(n):
     n = unit(n)
     J = jax.jacfwd(g.contact_frame)(jnp.asarray(n))
@@ -132,6 +132,23 @@ def test_contact_frame_gradient_is_finite_for_every_unit_normal(n):
     dR = np.asarray(J) @ t
     S = R.T @ dR
     np.testing.assert_allclose(S, -S.T, atol=1e-12)
+
+
+def test_contact_frame_is_continuous_across_the_coordinate_planes():
+    # a path of normals through n_z = 0 and n_x = 0 (box side faces, planar worlds)
+    a = np.linspace(-0.3, 0.3, 601)
+    for path in (np.stack([np.cos(a), 0.3 + 0 * a, np.sin(a)], 1),
+                 np.stack([np.sin(a), 0.2 + 0 * a, np.cos(a)], 1)):
+        R = np.asarray(g.contact_frames(jnp.asarray(unit(path))))
+        step = np.max(np.abs(np.diff(R, axis=0)))
+        assert step < 5 * (a[1] - a[0])
+
+
+def test_contact_frame_of_a_planar_world_keeps_t_in_the_plane():
+    n = unit([[1.0, 0, 0.3], [-0.2, 0, -1], [0, 0, 1]])
+    R = np.asarray(g.contact_frames(jnp.asarray(n)))
+    np.testing.assert_allclose(R[:, 1, 0], 0.0, atol=1e-15)  # t has no y component
+    np.testing.assert_allclose(R[:, :, 1], np.tile([0, 1.0, 0], (3, 1)), atol=1e-15)
 
 
 # --------------------------------------------------------------------------- friction cones
