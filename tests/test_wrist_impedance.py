@@ -371,3 +371,102 @@ def test_static_h_comp_predicts_the_wrist_sensor_reading_through_the_sim_sensors
     np.testing.assert_allclose(np.asarray(wi.interaction_wrench(jnp.asarray(h_a),
                                                                 jnp.asarray(h_comp))), 0,
                                atol=1e-8)
+
+
+# ---------------------------------------------------------------------------------------------
+# The multi-rate controller closed around CPU MuJoCo (seven-joint arm, three-finger hand)
+# ---------------------------------------------------------------------------------------------
+Q_SEVEN = np.array([0.1, 0.6, -0.2, -1.3, 0.3, 0.8, 0.2,      # arm
+                    0.3, 0.4, 0.3, 0.1, 0.4, 0.3, 0.2, 0.5])  # middle, index, thumb
+PUSH = np.array([10.0, 8.0, 0.0, 0.0, 0.0, 0.0])  # on the palm, world frame, from T_PUSH
+T_PUSH, T_END = 0.3, 1.6
+
+
+@pytest.fixture(scope="module")
+def closed_loop(seven_arm):
+    """Run the controller on the plant (= its nominal model) in MuJoCo C, noise off; the
+    hand's planner gains are made negligible (nothing to grasp), the palm is pushed."""
+    import mujoco
+
+    from armhand_jax.sim import sensors
+
+    system = seven_arm
+    ctrl, params = wi.wrist_impedance_controller(
+        system, arm="arm", object_mass=0.0,
+        gains={"hand": {"C_f": 1e-12, "C_I": 1e-12}})
+    m = system.mj_model
+    d = mujoco.MjData(m)
+    d.qpos[:] = np.asarray(system.qpos(jnp.asarray(Q_SEVEN)))
+    mujoco.mj_forward(m, d)
+    sm = sensors.sensor_model(system, noise=sensors.Noise(enabled=False))
+    truth = jax.jit(lambda raw, t: sensors.truth(sm, raw, t))
+    init = jax.jit(ctrl.init)
+    step = jax.jit(ctrl.step)
+    obs = truth(sensors.raw_from_mujoco(sm, m, d), 0.0)
+    state = init(params, obs)
+    palm = system.arms[0].palm_body_id
+    p0 = d.xpos[palm].copy()
+    log = {"t": [], "p_r": [], "p_d": [], "p_a": [], "hand_dx": [], "tick_hand": []}
+    dt = ctrl.period
+    assert dt == pytest.approx(float(m.opt.timestep))
+    for k in range(int(round(T_END / dt))):
+        t = k * dt
+        obs = truth(sensors.raw_from_mujoco(sm, m, d), t)
+        state, cmd, info = step(params, state, obs, t)
+        d.qfrc_applied[:] = 0
+        d.qfrc_applied[system.dof_adr] = np.asarray(cmd.tau)
+        d.xfrc_applied[palm] = PUSH if t >= T_PUSH else 0.0
+        mujoco.mj_step(m, d)
+        log["t"].append(t)
+        log["p_r"].append(np.asarray(info["arm"]["p_r"]))
+        log["p_d"].append(np.asarray(info["arm"]["p_d"]))
+        log["p_a"].append(d.xpos[palm].copy())
+        log["hand_dx"].append(np.asarray(state.held["hand"].dx))
+        log["tick_hand"].append(float(np.abs(np.asarray(info["hand"]["force_error"])).sum()))
+    out = {k: np.asarray(v) for k, v in log.items()}
+    out["p0"] = p0
+    return out
+
+
+def test_controller_holds_the_wrist_without_interaction(closed_loop):
+    lg = closed_loop
+    before = lg["t"] < T_PUSH
+    # The sensor's reading is what h_comp predicts: the reference stays on the plan ...
+    assert np.max(np.abs(lg["p_r"][before] - lg["p_d"][before])) < 2e-4
+    # ... and the wrist on its initial pose (joint tracking of the CLIK references).
+    assert np.max(np.abs(lg["p_a"][before] - lg["p0"])) < 1e-3
+
+
+def test_controller_complies_along_x_and_stays_stiff_along_masked_y(closed_loop):
+    lg = closed_loop
+    dp_r = lg["p_r"][-1] - lg["p_d"][-1]
+    K = 500.0  # default translational stiffness
+    np.testing.assert_allclose(dp_r[0], PUSH[0] / K, rtol=0.05)  # K^-1 F along the push
+    assert dp_r[1] == 0.0  # the y component never enters the filter
+    moved = lg["p_a"][-1] - lg["p0"]
+    np.testing.assert_allclose(moved[0], PUSH[0] / K, rtol=0.15)
+    assert abs(moved[1]) < 0.15 * PUSH[1] / K  # y only yields to the joint tracking error
+
+
+def test_hand_stage_runs_at_100_hz_inside_the_500_hz_controller(closed_loop):
+    # The hand info is produced only on the hand's ticks (every 5th arm period), zero between.
+    nz = closed_loop["tick_hand"] > 0
+    ticks = np.flatnonzero(nz)
+    assert ticks.size > 10 and np.all(ticks % 5 == 0)
+    assert np.all(nz[::5])
+
+
+def test_controller_is_registered_and_rejects_unknown_options(seven_arm):
+    from armhand_jax import control
+    from armhand_jax.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="unknown option; valid options: 'mask'"):
+        control.make("wrist_impedance", seven_arm, None, {"maks": [1, 0, 1, 1, 0, 1]})
+    with pytest.raises(ConfigError, match="positive"):
+        control.make("wrist_impedance", seven_arm, None, {"gains": {"clik": {"k_s": -1.0}}})
+    ctrl, params = control.make("wrist_impedance", seven_arm, None, {"arm_period": 0.002})
+    assert ctrl.period == 0.002 and set(params) == {"hand", "arm", "joint"}
+    # gains are softplus of the raw parameters: the defaults come back
+    from armhand_jax.control.base import positive
+
+    np.testing.assert_allclose(np.asarray(positive(params["arm"].impedance.K_p)), 500.0)

@@ -42,13 +42,17 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from armhand_jax import grasp
+from armhand_jax.control import clik2
+from armhand_jax.control import hand_planner as hp
 from armhand_jax.control.object_impedance import elastic_wrench
-from armhand_jax.errors import InputError
+from armhand_jax.errors import ConfigError, InputError, unknown_name
 from armhand_jax.spatial import (
     axis_angle_to_quat,
     block_rotation,
+    mat_to_quat,
     quat_mul,
     quat_to_mat,
     safe_norm,
@@ -269,6 +273,442 @@ def wrist_compensation(system, arm, q: Array, contact_points: Array, contact_for
                                  contact_points, qpos_ref)
 
 
+
+# ----------------------------------------------------------------------------------------------
+# The chapter 5 controller (Fig. 5.1): hand planner 100 Hz, impedance + CLIK 500 Hz
+# ----------------------------------------------------------------------------------------------
+#: Default gains (SI units). Hand: the normal planner (5.1)/(5.8) per finger; arm: the filter
+#: (5.2), critically damped per axis; CLIK (5.7): K_v = 2 sqrt(K); joint tracking by inverse
+#: dynamics, K_p (1/s^2) and K_d (1/s) per arm/finger joint.
+DEFAULT_GAINS = {
+    "hand": {"M": 1.0, "K_d": 40.0, "K_p": 400.0, "C_f": 2e-4, "C_I": 4e-3},
+    "impedance": {"M_d": [5.0, 5.0, 5.0, 0.5, 0.5, 0.5],
+                  "K_d": [100.0, 100.0, 100.0, 6.3, 6.3, 6.3],
+                  "K_p": [500.0, 500.0, 500.0], "K_o": [20.0, 20.0, 20.0]},
+    "clik": {"K": 400.0, "K_v": 40.0, "k_s": 5.0},
+    "joint": {"kp_arm": 2500.0, "kd_arm": 100.0, "kp_finger": 2500.0, "kd_finger": 100.0},
+}
+#: The experiment of 5.2 is not compliant along/about the base y axis.
+DEFAULT_MASK = (1.0, 0.0, 1.0, 1.0, 0.0, 1.0)
+
+
+class HandOut(NamedTuple):
+    """Held output of the hand stage, per finger (N,): reference squeeze dx (m, into the
+    object along the normal), its rate nu and acceleration nudot."""
+
+    dx: Array
+    nu: Array
+    nudot: Array
+
+
+class HandState(NamedTuple):
+    """Hand stage state: the normal planners and the (self-balanced) desired forces (N,)."""
+
+    planner: hp.NormalPlannerState
+    f_nd: Array
+
+
+class ArmOut(NamedTuple):
+    """Held output of the arm stage: joint references q_r, qd_r, qdd_r, each (n,)."""
+
+    q_r: Array
+    qd_r: Array
+    qdd_r: Array
+
+
+class ArmState(NamedTuple):
+    """Arm stage state.
+
+    ref: the impedance filter's wrist reference; clik: CLIK state in reduced coordinates
+    (arm joints, then one coordinate per coupled finger or its joints); q_init: (n,) joints at
+    init; r_s, n_palm: (N, 3) rest contact points and outward normals in palm coordinates;
+    seg_p0, seg_q0, seg_p1, seg_q1: (S, 3)/(S, 4) start and end poses of the S trajectory
+    segments; vdot_r: (6,) the last reference acceleration of the wrist.
+    """
+
+    ref: WristReference
+    clik: clik2.ClikState
+    q_init: Array
+    r_s: Array
+    n_palm: Array
+    seg_p0: Array
+    seg_q0: Array
+    seg_p1: Array
+    seg_q1: Array
+    vdot_r: Array
+
+
+class ArmParams(NamedTuple):
+    """Raw (softplus) arm-stage gains: the filter's and the CLIK's (K_v, K (6 + N,), k_s ())."""
+
+    impedance: ImpedanceGains
+    K_v: Array
+    K: Array
+    k_s: Array
+
+
+class JointParams(NamedTuple):
+    """Raw (softplus) joint PD gains, (n,) each."""
+
+    kp: Array
+    kd: Array
+
+
+def _vec(x, size: int, name: str) -> np.ndarray:
+    v = np.broadcast_to(np.asarray(x, dtype=float), (size,)) if np.ndim(x) <= 1 else None
+    if v is None or v.shape != (size,):
+        raise ConfigError(f"controller.wrist_impedance.{name}: give a scalar or {size} values, "
+                          f"got {np.shape(x)}")
+    if np.any(v <= 0):
+        raise ConfigError(f"controller.wrist_impedance.{name}: gains must be positive, got {v}")
+    return v.copy()
+
+
+def _rotation_between(a: Array, b: Array) -> Array:
+    """Rotation vector of the shortest rotation taking unit vector a onto unit vector b."""
+    c = jnp.cross(a, b)
+    sn = safe_norm(c)
+    ang = jnp.arctan2(sn, jnp.dot(a, b))
+    return jnp.where(sn > 1e-12, ang / jnp.where(sn > 1e-12, sn, 1.0), 0.0) * c
+
+
+def wrist_impedance_controller(system, world=None, *, arm=0, arm_period: float = 0.002,
+                               hand_period: float = 0.01, f_desired=(5.0, 5.0, 10.0),
+                               normals=None, gains=None, mask=DEFAULT_MASK,
+                               trajectory=(), compensation: str = "static",
+                               object_mass=None, finger_coupling=None,
+                               sensor_site: str | None = None, clik_damping: float = 1e-3):
+    """The chapter 5 controller of Fig. 5.1 as a multi-rate :class:`Controller`.
+
+    * hand stage, every ``hand_period`` (100 Hz): the normal-projected internal-force planner
+      (5.1)/(5.8) of each finger, driven by the measured (40 Hz, held) normal forces toward
+      self-balancing set points (``f_desired`` projected on the internal forces of the initial
+      grasp); outputs the contact-point references (squeeze along each normal).
+    * arm stage, every ``arm_period`` (500 Hz): the planned wrist trajectory (fifth-order
+      segments), the interaction wrench S (h_comp - h_a) from the wrist F/T sensor
+      (h_a = -obs.wrist_wrench) and h_comp of (5.3) (``compensation="static"``: hand weight and
+      the contact forces (5.5) of the object's weight; ``"dynamic"``: (2.52) with measured
+      velocities and reference accelerations and (5.4)), the impedance filter (5.2), and the
+      redundant second-order CLIK (5.7) on Jbar = blockdiag(J_a, J_f^n) giving joint references.
+    * every arm period: joint-space tracking of the references by inverse dynamics of the
+      nominal model, tau = B (qdd_r + K_d (qd_r - qd) + K_p (q_r - q)) + C qd + g.
+
+    Args:
+      system: the controller's nominal system (one arm's joints and fingers are controlled;
+        other joints are held at their initial values).
+      world: optional built world (its ``meta`` may give contact normals and the object mass).
+      arm: the controlled arm (name or index).
+      f_desired: (N,) desired normal forces (5.2: 5, 5, 10 N, thumb last).
+      normals: (N, 3) outward contact normals in the palm frame; default: from
+        ``world.meta["contacts"]["normal_object"]`` and the measured object pose at init, else
+        the directions from the object origin to the fingertips.
+      gains: nested dict overriding :data:`DEFAULT_GAINS`.
+      mask: (6,) axes of the base frame whose interaction wrench enters the filter.
+      trajectory: sequence of segments ``{"start": s, "duration": s, "dp": [x, y, z] (world),
+        "rotvec": [...] (world) or "align_object_x": true}``, chained from the initial wrist pose.
+      compensation: ``"static"`` (5.3) or ``"dynamic"`` (2.52).
+      object_mass: nominal object mass for (5.4)/(5.5) (default: the nominal system's object
+        body mass; 0 when it has none).
+      finger_coupling: optional {finger name: [ratio per joint]} of an underactuated finger,
+        q_f = q_f0 + ratios * theta; a ratio 0 holds that joint (e.g. a fixed spread).
+      sensor_site: the site of the wrist force/torque sensor, whose moment is moved to the palm
+        origin; default: the site of a force sensor between the arm's last joint and its palm
+        (none found: the moment is taken about the palm origin).
+      clik_damping: damping of the CLIK's pseudo-inverse.
+
+    Returns:
+      ``(controller, params)``: params ``{"hand": PlannerGains, "arm": ArmParams, "joint":
+      JointParams}`` of raw gains, each gain = ``softplus(raw)`` (:func:`~armhand_jax.control.
+      base.positive`).
+    """
+    from armhand_jax import dynamics, kinematics
+    from armhand_jax.control import base
+
+    a = kinematics._arm(system, arm)
+    ia = system.arms.index(a)
+    fingers = a.fingers
+    N = len(fingers)
+    n = system.n
+    if N == 0:
+        raise ConfigError(f"controller.wrist_impedance: arm {a.name!r} has no fingers")
+    f_des = hp.check_normal_setpoint(np.broadcast_to(np.asarray(f_desired, float), (N,)))
+    if compensation not in ("static", "dynamic"):
+        raise ConfigError(f"controller.wrist_impedance.compensation: {compensation!r}; valid: "
+                          "'static', 'dynamic'")
+    g = {k: dict(v) for k, v in DEFAULT_GAINS.items()}
+    for k, v in (gains or {}).items():
+        if k not in g:
+            raise ConfigError(f"controller.wrist_impedance.gains.{k}: unknown; valid: "
+                              f"{', '.join(g)}")
+        for kk in v:
+            if kk not in g[k]:
+                raise ConfigError(f"controller.wrist_impedance.gains.{k}.{kk}: unknown; valid: "
+                                  f"{', '.join(g[k])}")
+        g[k].update(v)
+    mask_v = np.asarray(mask, float)
+    if mask_v.shape != (6,):
+        raise ConfigError(f"controller.wrist_impedance.mask: 6 values, got {mask_v.shape}")
+
+    # --- reduced CLIK coordinates: T maps them to q (arm joints, then finger coordinates)
+    coupling = dict(finger_coupling or {})
+    for name in coupling:
+        if name not in [f.name for f in fingers]:
+            raise ConfigError(f"controller.wrist_impedance.finger_coupling.{name}: not a finger "
+                              f"of arm {a.name!r}; valid: {', '.join(f.name for f in fingers)}")
+    cols = [np.eye(n)[:, j] for j in a.q_index]
+    for f in fingers:
+        if f.name in coupling:
+            c = np.asarray(coupling[f.name], float)
+            if c.shape != (len(f.joints),):
+                raise ConfigError(f"controller.wrist_impedance.finger_coupling.{f.name}: one "
+                                  f"ratio per joint ({len(f.joints)}), got {c.shape}")
+            col = np.zeros(n)
+            col[f.q_index] = c
+            cols.append(col)
+        else:
+            cols.extend(np.eye(n)[:, j] for j in f.q_index)
+    T = np.stack(cols, axis=1)  # (n, n_red)
+    n_red = T.shape[1]
+    m_task = 6 + N
+    idx = np.asarray([system.fingers.index(f) for f in fingers])  # this arm's fingers
+    finger_mask = np.zeros((N, n))
+    for j, f in enumerate(fingers):
+        finger_mask[j, f.q_index] = 1.0
+    is_arm = np.zeros(n, bool)
+    is_arm[a.q_index] = True
+
+    # --- wrist sensor site
+    import mujoco
+
+    mjm = system.mj_model
+    site_id = -1
+    if sensor_site is not None:
+        site_id = mujoco.mj_name2id(mjm, mujoco.mjtObj.mjOBJ_SITE, sensor_site)
+        if site_id < 0:
+            names = [mujoco.mj_id2name(mjm, mujoco.mjtObj.mjOBJ_SITE, i) or ""
+                     for i in range(mjm.nsite)]
+            raise unknown_name("site", sensor_site, names, "controller.wrist_impedance")
+    else:
+        chain = set()
+        b = a.palm_body_id
+        while b > 0 and b != int(mjm.jnt_bodyid[a.joint_ids[-1]]):
+            chain.add(b)
+            b = int(mjm.body_parentid[b])
+        chain.add(b)
+        for i in range(mjm.nsensor):
+            if (int(mjm.sensor_type[i]) == int(mujoco.mjtSensor.mjSENS_FORCE)
+                    and int(mjm.sensor_objtype[i]) == int(mujoco.mjtObj.mjOBJ_SITE)
+                    and int(mjm.site_bodyid[int(mjm.sensor_objid[i])]) in chain):
+                site_id = int(mjm.sensor_objid[i])
+                break
+
+    # --- object mass (nominal) and normals
+    ob = system.object_body_id
+    if object_mass is None:
+        object_mass = float(system.mj_model.body_mass[ob]) if ob >= 0 else 0.0
+    object_inertia = (jnp.asarray(system.mj_model.body_inertia[ob]) if ob >= 0
+                      else jnp.zeros(3))
+    normals_obj = None
+    meta = getattr(world, "meta", None) or {}
+    if normals is None and "contacts" in meta and "normal_object" in meta["contacts"]:
+        normals_obj = np.asarray(meta["contacts"]["normal_object"], float)
+        if normals_obj.shape != (N, 3):
+            normals_obj = None
+    if normals is not None:
+        normals = np.asarray(normals, float)
+        if normals.shape != (N, 3):
+            raise ConfigError(f"controller.wrist_impedance.normals: ({N}, 3), got "
+                              f"{normals.shape}")
+
+    # --- trajectory segments (host)
+    segs = []
+    for k, sg in enumerate(trajectory or ()):
+        sg = dict(sg)
+        bad = set(sg) - {"start", "duration", "dp", "rotvec", "align_object_x"}
+        if bad:
+            raise ConfigError(f"controller.wrist_impedance.trajectory[{k}]: unknown keys "
+                              f"{sorted(bad)}; valid: start, duration, dp, rotvec, "
+                              "align_object_x")
+        if float(sg.get("duration", 0.0)) <= 0:
+            raise ConfigError(f"controller.wrist_impedance.trajectory[{k}].duration must be > 0")
+        segs.append((float(sg.get("start", 0.0)), float(sg["duration"]),
+                     np.asarray(sg.get("dp", (0.0, 0.0, 0.0)), float),
+                     np.asarray(sg.get("rotvec", (0.0, 0.0, 0.0)), float),
+                     bool(sg.get("align_object_x", False))))
+    dt_arm = float(arm_period)
+    dt_hand = float(hand_period)
+    mask_j = jnp.asarray(mask_v)
+
+    def geometry(obs):
+        kin = kinematics.forward_kinematics(system, obs.q)
+        p_a, R_a = kin.palm_pos[ia], kin.palm_rot[ia]
+        tips = kin.tip_pos[idx]
+        if normals is not None:
+            n_w = jnp.asarray(normals, p_a.dtype) @ R_a.T
+        elif normals_obj is not None:
+            n_w = jnp.asarray(normals_obj, p_a.dtype) @ quat_to_mat(obs.object_quat).T
+        else:
+            n_w = jax.vmap(lambda v: v / safe_norm(v))(tips - obs.object_pos)
+        return kin, p_a, R_a, tips, n_w
+
+    # --- hand stage -----------------------------------------------------------------------
+    def hand_init(params, obs):
+        _, _, _, tips, n_w = geometry(obs)
+        f_nd = hp.self_balancing_normal_forces(tips - obs.object_pos, n_w,
+                                               jnp.asarray(f_des, tips.dtype))
+        z = jnp.zeros(N, tips.dtype)
+        return HandState(planner=hp.normal_planner_init(N, tips.dtype), f_nd=f_nd), \
+            HandOut(dx=z, nu=z, nudot=z)
+
+    def hand_step(params, state, obs, t, held):
+        gains_h = jax.tree_util.tree_map(base.positive, params)
+        f_n = obs.normal_force[idx]
+        planner, nudot = hp.normal_planner_step(gains_h, state.planner, state.f_nd, f_n,
+                                                dt_hand)
+        out = HandOut(dx=planner.dx, nu=planner.nu, nudot=nudot)
+        return state._replace(planner=planner), out, {
+            "force_error": state.f_nd - f_n, "f_nd": state.f_nd}
+
+    # --- arm stage ------------------------------------------------------------------------
+    def task_kinematics(q, n_palm, r_s):
+        """Jbar (m, n_red), palm pose and squeeze coordinates of the fingertips at q."""
+        kin = kinematics.forward_kinematics(system, q)
+        p_a, R_a = kin.palm_pos[ia], kin.palm_rot[ia]
+        tips = kin.tip_pos[idx]
+        n_in = -(n_palm @ R_a.T)  # inward normals, world
+        J_arm = kin.palm_jac[ia] * jnp.asarray(is_arm, q.dtype)
+        J_fn = jnp.einsum("ji,jik->jk", n_in, kin.tip_jac[idx][:, :3, :]) * finger_mask
+        J = jnp.concatenate([J_arm, J_fn], axis=0) @ jnp.asarray(T, q.dtype)
+        squeeze = -jnp.einsum("ji,ji->j", n_palm, (tips - p_a) @ R_a - r_s)
+        return J, p_a, R_a, squeeze
+
+    def trajectory_target(state, t):
+        p0, q0 = state.seg_p0[0], state.seg_q0[0]
+        tg = WristTarget(p=p0, quat=q0, v=jnp.zeros(6, p0.dtype), vdot=jnp.zeros(6, p0.dtype))
+        for k, (t0, dur, _, _, _) in enumerate(segs):
+            tk = quintic_pose(t, t0, dur, state.seg_p0[k], state.seg_q0[k], state.seg_p1[k],
+                              state.seg_q1[k])
+            tg = jax.tree_util.tree_map(lambda x, y, t0=t0: jnp.where(t >= t0, x, y), tk, tg)
+        return tg
+
+    def arm_init(params, obs):
+        kin, p_a, R_a, tips, n_w = geometry(obs)
+        dtype = p_a.dtype
+        quat_a = mat_to_quat(R_a)
+        R_o = quat_to_mat(obs.object_quat)
+        p0s, q0s, p1s, q1s = [], [], [], []
+        p, qt = p_a, quat_a
+        for _, _, dp, rotvec, align in segs:
+            p1 = p + jnp.asarray(dp, dtype)
+            if align:
+                R_cur = quat_to_mat(qt) @ R_a.T @ R_o  # object orientation at segment start
+                rv = _rotation_between(R_cur[:, 0], jnp.array([1.0, 0.0, 0.0], dtype))
+            else:
+                rv = jnp.asarray(rotvec, dtype)
+            q1 = quat_mul(axis_angle_to_quat(rv), qt)
+            p0s.append(p), q0s.append(qt), p1s.append(p1), q1s.append(q1)
+            p, qt = p1, q1
+        if not segs:
+            p0s, q0s, p1s, q1s = [p_a], [quat_a], [p_a], [quat_a]
+        z6 = jnp.zeros(6, dtype)
+        target0 = WristTarget(p=p_a, quat=quat_a, v=z6, vdot=z6)
+        state = ArmState(
+            ref=reference_from_target(target0),
+            clik=clik2.ClikState(q=jnp.zeros(n_red, dtype), qd=jnp.zeros(n_red, dtype)),
+            q_init=obs.q, r_s=(tips - p_a) @ R_a, n_palm=n_w @ R_a,
+            seg_p0=jnp.stack(p0s), seg_q0=jnp.stack(q0s), seg_p1=jnp.stack(p1s),
+            seg_q1=jnp.stack(q1s), vdot_r=z6)
+        zn = jnp.zeros(n, dtype)
+        return state, ArmOut(q_r=obs.q, qd_r=zn, qdd_r=zn)
+
+    def arm_step(params, state, obs, t, held):
+        imp = ImpedanceGains(*(base.positive(x) for x in params.impedance))
+        K_v, K, k_s = base.positive(params.K_v), base.positive(params.K), base.positive(params.k_s)
+        target = trajectory_target(state, t)
+        # interaction wrench at the wrist
+        kin = kinematics.forward_kinematics(system, obs.q)
+        p_a, R_a = kin.palm_pos[ia], kin.palm_rot[ia]
+        tips = kin.tip_pos[idx]
+        h_a = -obs.wrist_wrench[ia]  # the sensor reads the arm's wrench on the hand
+        if site_id >= 0:
+            h_a = shift_wrench(h_a, kin.data.site_xpos[site_id], p_a)
+        n_w = state.n_palm @ R_a.T
+        g_vec = jnp.asarray(system.mj_model.opt.gravity, p_a.dtype)
+        g_o = jnp.concatenate([-object_mass * g_vec, jnp.zeros(3, p_a.dtype)])
+        if compensation == "static":  # (5.3) with the contact forces of (5.5)
+            f_c = contact_force_estimate(tips - obs.object_pos, n_w, g_o)
+            h_comp = wrist_compensation(system, ia, obs.q, tips, f_c)
+        else:  # (2.52) with (5.4): the object moves rigidly with the wrist reference
+            v_a = kin.palm_jac[ia] @ obs.qd
+            a_a = state.vdot_r
+            w, r_o = v_a[3:], obs.object_pos - p_a
+            a_o = a_a[:3] + jnp.cross(a_a[3:], r_o) + jnp.cross(w, jnp.cross(w, r_o))
+            B_o, c_o, g_o2 = dynamics.object_dynamics(
+                jnp.asarray(object_mass, p_a.dtype), object_inertia,
+                quat_to_mat(obs.object_quat), obs.object_vel, g_vec)
+            w_o = B_o @ jnp.concatenate([a_o, a_a[3:]]) + c_o + g_o2
+            f_c = contact_force_estimate(tips - obs.object_pos, n_w, w_o)
+            h_comp = wrist_compensation(system, ia, obs.q, tips, f_c, obs.qd,
+                                        held["arm"].qdd_r, v_a, a_a)
+        h = interaction_wrench(h_a, h_comp, mask_j)
+        ref, vdot_r = impedance_step(imp, target, state.ref, h, dt_arm)
+        # second-order CLIK (5.7) on the arm wrist and the finger squeezes
+        Tj = jnp.asarray(T, p_a.dtype)
+        q_r = state.q_init + Tj @ state.clik.q
+        qd_r = Tj @ state.clik.qd
+        fun = lambda q: task_kinematics(q, state.n_palm, state.r_s)
+        (J, p_e, R_e, sq), (J_dot, _, _, _) = jax.jvp(fun, (q_r,), (qd_r,))
+        hand = held["hand"]
+        e_p = jnp.concatenate([clik2.pose_error(ref.p, ref.quat, p_e, mat_to_quat(R_e)),
+                               hand.dx - sq])
+        v_r = jnp.concatenate([ref.v, hand.nu])
+        a_r = jnp.concatenate([vdot_r, hand.nudot])
+        xi_dd = clik2.clik2_redundant_accel(J, J_dot, state.clik.qd, v_r, a_r, e_p, K_v, K, k_s,
+                                            clik_damping)
+        xi = clik2.clik_integrate(state.clik, xi_dd, dt_arm)
+        out = ArmOut(q_r=state.q_init + Tj @ xi.q, qd_r=Tj @ xi.qd, qdd_r=Tj @ xi_dd)
+        info = {"clik_error": e_p, "h": h, "h_a": h_a, "h_comp": h_comp,
+                "p_d": target.p, "quat_d": target.quat, "p_r": ref.p, "quat_r": ref.quat,
+                "p_a": p_a, "quat_a": mat_to_quat(R_a), "f_cE": f_c}
+        return state._replace(ref=ref, clik=xi, vdot_r=vdot_r), out, info
+
+    # --- joint tracking -------------------------------------------------------------------
+    def combine(params, held, obs, t):
+        # joint-space inverse-dynamics tracking of the CLIK references on the nominal model:
+        # tau = B (qdd_r + K_d (qd_r - qd) + K_p (q_r - q)) + C qd + g
+        kp, kd = base.positive(params["joint"].kp), base.positive(params["joint"].kd)
+        out = held["arm"]
+        jd = dynamics.joint_dynamics(system, obs.q, obs.qd)
+        acc = out.qdd_r + kd * (out.qd_r - obs.qd) + kp * (out.q_r - obs.q)
+        tau = jd.mass @ acc + jd.bias
+        return base.command(system, tau=tau), {"joint_error": out.q_r - obs.q}
+
+    stages = [base.Stage("hand", dt_hand, hand_init, hand_step),
+              base.Stage("arm", dt_arm, arm_init, arm_step)]
+    ctrl = base.multirate(stages, dt_arm, combine, name="wrist_impedance")
+
+    gh = g["hand"]
+    hand_params = hp.PlannerGains(*(base.raw_positive(_vec(gh[k], N, f"gains.hand.{k}"))
+                                    for k in ("M", "K_d", "K_p", "C_f", "C_I")))
+    gi = g["impedance"]
+    imp_params = ImpedanceGains(
+        M_d=base.raw_positive(_vec(gi["M_d"], 6, "gains.impedance.M_d")),
+        K_d=base.raw_positive(_vec(gi["K_d"], 6, "gains.impedance.K_d")),
+        K_p=base.raw_positive(_vec(gi["K_p"], 3, "gains.impedance.K_p")),
+        K_o=base.raw_positive(_vec(gi["K_o"], 3, "gains.impedance.K_o")))
+    gc = g["clik"]
+    arm_params = ArmParams(impedance=imp_params,
+                           K_v=base.raw_positive(_vec(gc["K_v"], m_task, "gains.clik.K_v")),
+                           K=base.raw_positive(_vec(gc["K"], m_task, "gains.clik.K")),
+                           k_s=base.raw_positive(_vec(gc["k_s"], 1, "gains.clik.k_s"))[0])
+    gj = g["joint"]
+    kp = np.where(is_arm, gj["kp_arm"], gj["kp_finger"])
+    kd = np.where(is_arm, gj["kd_arm"], gj["kd_finger"])
+    joint_params = JointParams(kp=base.raw_positive(_vec(kp, n, "gains.joint.kp")),
+                               kd=base.raw_positive(_vec(kd, n, "gains.joint.kd")))
+    return ctrl, {"hand": hand_params, "arm": arm_params, "joint": joint_params}
+
+
 __all__ = [
     "ImpedanceGains",
     "WristReference",
@@ -285,4 +725,20 @@ __all__ = [
     "shift_wrench",
     "stiffness_wrench",
     "wrist_compensation",
+    "wrist_impedance_controller",
 ]
+
+
+def _register() -> None:
+    """Register :func:`wrist_impedance_controller` as controller ``"wrist_impedance"``."""
+    from armhand_jax import control
+
+    def make(system, world, cfg):
+        valid = control.options_of(wrist_impedance_controller, skip=2)
+        control.check_options(cfg, valid, "controller.wrist_impedance")
+        return wrist_impedance_controller(system, world, **cfg)
+
+    control.register("wrist_impedance", make, replace=True)
+
+
+_register()
