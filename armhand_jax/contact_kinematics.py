@@ -11,8 +11,11 @@ Frames and symbols (all vectors world frame unless a name says ``_o`` for the ob
   p_f - o_k = (l - dl) n, where o_k, the pad's tip point, coincides with o_c (2.15);
 - the ball-and-socket angles theta with R_c = R_f R(theta) (2.14): ``ball="xyz_euler"``,
   R(theta) = R_x(theta_1) R_y(theta_2) R_z(theta_3) (swing theta_1, theta_2, twist theta_3
-  about the contact normal, singular at theta_2 = +-pi/2), or ``ball="hinge_y"`` for planar
-  worlds (motion in x-z, one angle about y: R(theta) = R_y(theta_1));
+  about the contact normal, singular at theta_2 = +-pi/2), or for planar worlds (motion in
+  x-z, one angle about y) ``ball="hinge_y"``, R(theta) = R_y(theta_1), when the fingertip
+  frame's y axis is the contact frame's y axis, and ``"hinge_y_flipped"``,
+  R(theta) = R_y(theta_1) R_x(pi), when they are opposite (in ``armhand_jax.worlds.planar``
+  the charts' y axis is -y, hand 1's fingertip frames have +y and hand 2's -y);
 - the passive joints of the extended finger eta = [xi; theta] (2.18).
 
 The contact kinematics of one finger (2.18):
@@ -28,7 +31,7 @@ Derivation notes: equating the finger-side rates (2.14), (2.16) with the object-
 (2.11) gives exactly (2.18) with the matrices above; (2.17) as printed multiplies J_dl by dl
 where (2.16) and (2.18) have dl_dot, and the latter is implemented. D(theta) maps theta_dot to
 the angular velocity of Sigma_c relative to Sigma_f expressed in Sigma_f, so J_theta = [0;
-R_f D]. ``ball="hinge_y"`` is the planar reduction of the ball-and-socket pair (not in the
+R_f D]. The "hinge_y" balls are the planar reduction of the ball-and-socket pair (not in the
 thesis's text, which treats the 3D case); there D = y and n_theta = 1.
 
 ``contact_residual`` is the closure error of (2.15) and of R_c = R_f R(theta); its time
@@ -87,7 +90,8 @@ __all__ = [
 ]
 
 #: ball-and-socket parametrizations and their number of angles
-BALLS: dict[str, int] = {"xyz_euler": 3, "hinge_y": 1}
+BALLS: dict[str, int] = {"xyz_euler": 3, "hinge_y": 1, "hinge_y_flipped": 1}
+_FLIP = np.diag([1.0, -1.0, -1.0])  # rotation by pi about x
 
 
 # ----- input checks (host side, at call/trace time) ---------------------------------------------
@@ -203,12 +207,15 @@ def euler_xyz_from_matrix(R: Array) -> Array:
 
 
 def ball_rotation(theta: Array, ball: str = "xyz_euler") -> Array:
-    """(n_theta,) -> (3, 3) relative rotation R^f_c(theta) of the ball-and-socket pair (2.14)."""
+    """(n_theta,) -> (3, 3) relative rotation R^f_c(theta) of the ball-and-socket pair (2.14):
+    R_x R_y R_z for "xyz_euler", R_y(theta) for "hinge_y", R_y(theta) R_x(pi) for
+    "hinge_y_flipped"."""
     if _ball(ball, "ball_rotation") == 3:
         return euler_xyz_to_matrix(theta)
     c, s = jnp.cos(theta[0]), jnp.sin(theta[0])
     z, o = jnp.zeros_like(c), jnp.ones_like(c)
-    return jnp.stack([jnp.stack([c, z, s]), jnp.stack([z, o, z]), jnp.stack([-s, z, c])])
+    R = jnp.stack([jnp.stack([c, z, s]), jnp.stack([z, o, z]), jnp.stack([-s, z, c])])
+    return R @ _FLIP if ball == "hinge_y_flipped" else R
 
 
 def ball_rate_matrix(theta: Array, ball: str = "xyz_euler") -> Array:
@@ -223,6 +230,8 @@ def ball_angles(R: Array, ball: str = "xyz_euler") -> Array:
     for ``"hinge_y"`` the y-rotation part of R)."""
     if _ball(ball, "ball_angles") == 3:
         return euler_xyz_from_matrix(R)
+    if ball == "hinge_y_flipped":
+        R = R @ _FLIP
     return _safe_atan2(R[0, 2] - R[2, 0], R[0, 0] + R[2, 2])[None]
 
 
@@ -365,8 +374,8 @@ def contact_angles(chart: Chart, xi: Array, R_o: Array, R_f: Array,
                    ball: str = "xyz_euler") -> Array:
     """(n_theta,) ball angles closing the orientation loop R_f R(theta) = R_o R^o_c(xi).
 
-    With ``"hinge_y"`` the loop closes only when R_f^T R_c is a rotation about y (planar
-    worlds); otherwise the y-rotation part is returned."""
+    With ``"hinge_y"`` ("hinge_y_flipped") the loop closes only when R_f^T R_c is a rotation
+    about y (times R_x(pi)), as in a planar world; otherwise the y-rotation part is returned."""
     fn = "contact_angles"
     R_f = _rotation(R_f, "R_f", fn)
     return ball_angles(R_f.T @ contact_frame(chart, xi, R_o), ball)
@@ -431,6 +440,18 @@ def _block_diag(blocks: Sequence[Array]) -> Array:
     return out
 
 
+def _balls(ball, N: int, fn: str) -> tuple[tuple[str, ...], int]:
+    balls = (ball,) * N if isinstance(ball, str) else tuple(ball)
+    if len(balls) != N:
+        raise InputError(f"{fn}: expected one ball name or {N} (one per finger), got "
+                         f"{len(balls)}")
+    nts = {_ball(b, fn) for b in balls}
+    if len(nts) != 1:
+        raise InputError(f"{fn}: all fingers' balls must have the same number of angles "
+                         f"(theta is (N, n_theta)); got {list(balls)}")
+    return balls, nts.pop()
+
+
 def _charts(charts, N: int, fn: str) -> tuple[Chart, ...]:
     if isinstance(charts, Chart):
         charts = (charts,) * N
@@ -453,25 +474,29 @@ def stack_object_twist(v_o: Array, n_fingers: int) -> Array:
 
 
 def extended_jacobians(J_F: Array, R_f: Array, charts, xi: Array, theta: Array, R_o: Array,
-                       l: Array, dl: Array, ball: str = "xyz_euler") -> ExtendedSystem:
+                       l: Array, dl: Array, ball: str | Sequence[str] = "xyz_euler"
+                       ) -> ExtendedSystem:
     """J~ = [J, J_eta] and G~ of (3.2) from the fingertip Jacobians and orientations.
 
     Args: J_F (N, 6, n) fingertip Jacobians ([linear; angular], world frame), R_f (N, 3, 3)
     fingertip orientations, charts (one chart, or N), xi (N, dim), theta (N, n_theta),
-    R_o (3, 3), l rest lengths (scalar or (N,)), dl compressions (N,).
+    R_o (3, 3), l rest lengths (scalar or (N,)), dl compressions (N,), ball one name or one
+    per finger (with equal n_theta; a planar world's two hands take "hinge_y_flipped" and
+    "hinge_y").
     """
     fn = "extended_jacobians"
     if jnp.ndim(J_F) != 3 or tuple(jnp.shape(J_F))[1] != 6:
         raise InputError(f"{fn}: J_F must have shape (N, 6, n), got {tuple(jnp.shape(J_F))}")
     N, _, n = J_F.shape
     charts = _charts(charts, N, fn)
-    dim, nt = charts[0].dim, _ball(ball, fn)
+    balls, nt = _balls(ball, N, fn)
+    dim = charts[0].dim
     R_f = _shape(R_f, (N, 3, 3), "R_f", fn)
     xi = _shape(xi, (N, dim), "xi", fn)
     theta = _shape(theta, (N, nt), "theta", fn)
     l, dl = _pad(l, dl, fn, (N,))
     l = jnp.broadcast_to(l, (N,))
-    fingers = [extended_finger(charts[j], xi[j], theta[j], R_o, R_f[j], l[j], dl[j], ball)
+    fingers = [extended_finger(charts[j], xi[j], theta[j], R_o, R_f[j], l[j], dl[j], balls[j])
                for j in range(N)]
     J = jnp.reshape(J_F, (6 * N, n))
     J_eta = _block_diag([f.J_eta for f in fingers])
@@ -485,7 +510,8 @@ def extended_jacobians(J_F: Array, R_f: Array, charts, xi: Array, theta: Array, 
 
 
 def extended_residual(p_f: Array, R_f: Array, charts, xi: Array, theta: Array, p_o: Array,
-                      R_o: Array, l: Array, dl: Array, ball: str = "xyz_euler") -> Array:
+                      R_o: Array, l: Array, dl: Array, ball: str | Sequence[str] = "xyz_euler"
+                      ) -> Array:
     """(N, 6) :func:`contact_residual` of every finger, from fingertip positions p_f (N, 3) and
     orientations R_f (N, 3, 3); other arguments as :func:`extended_jacobians`."""
     fn = "extended_residual"
@@ -493,18 +519,19 @@ def extended_residual(p_f: Array, R_f: Array, charts, xi: Array, theta: Array, p
         raise InputError(f"{fn}: p_f must have shape (N, 3), got {tuple(jnp.shape(p_f))}")
     N = p_f.shape[0]
     charts = _charts(charts, N, fn)
-    dim, nt = charts[0].dim, _ball(ball, fn)
+    balls, nt = _balls(ball, N, fn)
+    dim = charts[0].dim
     R_f = _shape(R_f, (N, 3, 3), "R_f", fn)
     xi = _shape(xi, (N, dim), "xi", fn)
     theta = _shape(theta, (N, nt), "theta", fn)
     l, dl = _pad(l, dl, fn, (N,))
     l = jnp.broadcast_to(l, (N,))
     return jnp.stack([contact_residual(charts[j], xi[j], theta[j], p_o, R_o, p_f[j], R_f[j],
-                                       l[j], dl[j], ball) for j in range(N)])
+                                       l[j], dl[j], balls[j]) for j in range(N)])
 
 
 def extended_system(system, q: Array, charts, xi: Array, theta: Array, R_o: Array, l: Array,
-                    dl: Array, ball: str = "xyz_euler", p_o: Array | None = None,
+                    dl: Array, ball: str | Sequence[str] = "xyz_euler", p_o: Array | None = None,
                     qpos_ref: Array | None = None) -> ExtendedSystem:
     """Whole-system form (3.2) for a :class:`~armhand_jax.System` at joints q (n,):
     J~(q~, dl) q~_dot + J_dl dl_dot = G~^T(eta, dl) v~_o.

@@ -40,13 +40,12 @@ _AXES = np.array([[0, 0, 1], [0, 1, 0], [1, 0.2, 0], [0, 1, 0.3], [0.3, 0, 1], [
 _AXES /= np.linalg.norm(_AXES, axis=1, keepdims=True)
 _OFFS = np.array([[0, 0, 0.1], [0.12, 0, 0], [0.08, 0.01, 0], [0.05, 0, 0.01], [0.03, 0, 0],
                   [0.02, 0, 0]])
-_PLANAR_AXES = np.tile([0.0, 1.0, 0.0], (3, 1))
 _PLANAR_OFFS = np.array([[0.1, 0, 0], [0.06, 0, 0], [0.04, 0, 0]])
 
 
-def _chain(axes, offs):
+def _chain(axes, offs, base=np.eye(3)):
     def fk(q):
-        R, p = jnp.eye(3), jnp.zeros(3)
+        R, p = jnp.asarray(base), jnp.zeros(3)
         for i in range(len(axes)):
             R = R @ _rot(axes[i], q[i])
             p = p + R @ offs[i]
@@ -62,7 +61,15 @@ def _chain(axes, offs):
 
 
 FINGER = _chain(_AXES, _OFFS)
-PLANAR_FINGER = _chain(_PLANAR_AXES, _PLANAR_OFFS)
+# planar fingers with hinge axes along +y (y_f = +y, opposite to the planar charts' -y: the
+# flipped hinge) and, mounted turned by pi about z, along -y (y_f = -y: the plain hinge), like
+# the planar world's two hands
+_Y_AXES = np.tile([0.0, 1.0, 0.0], (3, 1))
+KINDS = {
+    "3d": (FINGER, "xyz_euler"),
+    "planar+y": (_chain(_Y_AXES, _PLANAR_OFFS), "hinge_y_flipped"),
+    "planar-y": (_chain(_Y_AXES, _PLANAR_OFFS, np.diag([-1.0, -1.0, 1.0])), "hinge_y"),
+}
 
 
 def _exp_rot(w, h):
@@ -156,12 +163,19 @@ def test_euler_angles_from_matrix_invert_the_rotation_and_agree_with_scipy(theta
         assert np.abs(np.angle(np.exp(1j * (back - ref)))).max() < 1e-9
 
 
-def test_planar_hinge_ball_is_a_rotation_about_y():
+def test_planar_hinge_balls_rotate_about_y():
     th = jnp.array([0.7])
-    R = np.asarray(ck.ball_rotation(th, "hinge_y"))
-    assert np.abs(R - Rotation.from_rotvec([0, 0.7, 0]).as_matrix()).max() < 1e-15
-    assert np.allclose(ck.ball_rate_matrix(th, "hinge_y")[:, 0], [0, 1, 0])
-    assert abs(float(ck.ball_angles(jnp.asarray(R), "hinge_y")[0]) - 0.7) < 1e-14
+    Ry = Rotation.from_rotvec([0, 0.7, 0]).as_matrix()
+    for ball, ref in (("hinge_y", Ry), ("hinge_y_flipped", Ry @ np.diag([1.0, -1.0, -1.0]))):
+        R = np.asarray(ck.ball_rotation(th, ball))
+        assert np.abs(R - ref).max() < 1e-15
+        assert abs(np.linalg.det(R) - 1) < 1e-15
+        assert np.allclose(ck.ball_rate_matrix(th, ball)[:, 0], [0, 1, 0])
+        assert abs(float(ck.ball_angles(jnp.asarray(R), ball)[0]) - 0.7) < 1e-14
+        h = 1e-6  # D = y: the relative angular velocity is about y
+        W = (np.asarray(ck.ball_rotation(th + h, ball) - ck.ball_rotation(th - h, ball))
+             / (2 * h)) @ R.T
+        assert np.abs(np.array([W[2, 1], W[0, 2], W[1, 0]]) - [0, 1, 0]).max() < 1e-9
 
 
 # ----- the elastic pad ----------------------------------------------------------------------------
@@ -217,14 +231,14 @@ def _joints(t, q0, amp):
     return q0 + amp * jnp.sin(freq * t), amp * freq * jnp.cos(freq * t)
 
 
-@functools.partial(jax.jit, static_argnames=("planar", "drop_J_prime"))
-def _rhs(chart, t, z, q0, p0, amp, planar, drop_J_prime=False):
+@functools.partial(jax.jit, static_argnames=("kind", "drop_J_prime"))
+def _rhs(chart, t, z, q0, p0, amp, kind, drop_J_prime=False):
     """z_dot for the passive joints z = [xi; theta; dl], solved from (2.18) given the finger's
     joint motion and the object's (for planar worlds from its x, z and omega_y rows)."""
-    fk, jac = PLANAR_FINGER if planar else FINGER
+    (fk, jac), ball = KINDS[kind]
+    planar = kind != "3d"
     pose = _planar_object_pose if planar else _object_pose
-    ball = "hinge_y" if planar else "xyz_euler"
-    d, nt = chart.dim, (1 if planar else 3)
+    d, nt = chart.dim, ck.BALLS[ball]
     rows = jnp.array([0, 2, 4]) if planar else jnp.arange(6)
     q, qd = _joints(t, q0, amp)
     _, R_f = fk(q)
@@ -238,23 +252,22 @@ def _rhs(chart, t, z, q0, p0, amp, planar, drop_J_prime=False):
     return jnp.linalg.solve(A[rows], b[rows])
 
 
-@functools.partial(jax.jit, static_argnames=("planar",))
-def _residual(chart, t, z, q0, p0, amp, planar):
-    fk = (PLANAR_FINGER if planar else FINGER)[0]
-    pose = _planar_object_pose if planar else _object_pose
-    ball = "hinge_y" if planar else "xyz_euler"
-    d, nt = chart.dim, (1 if planar else 3)
+@functools.partial(jax.jit, static_argnames=("kind",))
+def _residual(chart, t, z, q0, p0, amp, kind):
+    (fk, _), ball = KINDS[kind]
+    pose = _object_pose if kind == "3d" else _planar_object_pose
+    d, nt = chart.dim, ck.BALLS[ball]
     p_f, R_f = fk(_joints(t, q0, amp)[0])
     p_o, R_o, _ = pose(t, p0)
     return ck.contact_residual(chart, z[:d], z[d:d + nt], p_o, R_o, p_f, R_f, L_REST, z[-1], ball)
 
 
-def _integrate(chart, z0, q0, p0, amp, *, planar, drop_J_prime=False, steps=200, dt=1e-3):
+def _integrate(chart, z0, q0, p0, amp, *, kind, drop_J_prime=False, steps=200, dt=1e-3):
     """RK4 of the passive joints under (2.18); returns z(T), the largest closure residual along
     the way and the range of dl."""
-    f = lambda t, z: _rhs(chart, t, z, q0, p0, amp, planar, drop_J_prime)
+    f = lambda t, z: _rhs(chart, t, z, q0, p0, amp, kind, drop_J_prime)
     z = z0
-    worst = float(jnp.abs(_residual(chart, 0.0, z, q0, p0, amp, planar)).max())
+    worst = float(jnp.abs(_residual(chart, 0.0, z, q0, p0, amp, kind)).max())
     dls = [float(z[-1])]
     for i in range(steps):
         t = i * dt
@@ -263,35 +276,40 @@ def _integrate(chart, z0, q0, p0, amp, *, planar, drop_J_prime=False, steps=200,
         k3 = f(t + dt / 2, z + dt / 2 * k2)
         k4 = f(t + dt, z + dt * k3)
         z = z + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
-        worst = max(worst, float(jnp.abs(_residual(chart, t + dt, z, q0, p0, amp, planar)).max()))
+        worst = max(worst, float(jnp.abs(_residual(chart, t + dt, z, q0, p0, amp, kind)).max()))
         dls.append(float(z[-1]))
     return np.asarray(z), worst, (min(dls), max(dls))
 
 
-def _initial_state(chart, xi0, planar, dl0=0.010):
-    fk = (PLANAR_FINGER if planar else FINGER)[0]
+def _initial_state(chart, xi0, kind, dl0=0.010):
+    (fk, _), ball = KINDS[kind]
+    planar = kind != "3d"
     q0 = jnp.array([0.2, -0.4, 0.6]) if planar else jnp.array([0.3, -0.5, 0.4, 0.2, -0.3, 0.5])
     p_f, R_f = (np.asarray(x) for x in fk(q0))
     R_o0 = np.asarray(Rotation.from_rotvec([0, 0.3, 0]).as_matrix()) if planar else R0
     p_o0 = ck.consistent_object_position(chart, jnp.asarray(xi0), R_o0, p_f, L_REST, dl0)
     # the ball angles closing R_f R(theta) = R_o R_c^o(xi), from scipy (independent)
     R_rel = R_f.T @ R_o0 @ np.asarray(chart.gauss_frame(jnp.asarray(xi0)))
+    if ball == "hinge_y_flipped":
+        R_rel = R_rel @ np.diag([1.0, -1.0, -1.0])
     if planar:
-        theta0 = np.array([Rotation.from_matrix(R_rel).as_rotvec()[1]])
+        rotvec = Rotation.from_matrix(R_rel).as_rotvec()
+        assert np.abs(rotvec[[0, 2]]).max() < 1e-12  # a pure rotation about y
+        theta0 = rotvec[1:2]
     else:
         theta0 = Rotation.from_matrix(R_rel).as_euler("XYZ")
     z0 = jnp.concatenate([jnp.asarray(xi0), jnp.asarray(theta0), jnp.array([dl0])])
     return z0, q0, p_o0
 
 
-@pytest.mark.parametrize("name", ["sphere", "ellipsoid", "box", "cylinder", "planar_ellipse",
-                                  "planar_rect"])
-def test_passive_joints_moved_by_2_18_keep_the_finger_on_the_object_contact_point(name):
+@pytest.mark.parametrize(("name", "kind"), [
+    ("sphere", "3d"), ("ellipsoid", "3d"), ("box", "3d"), ("cylinder", "3d"),
+    ("planar_ellipse", "planar+y"), ("planar_rect", "planar-y")])
+def test_passive_joints_moved_by_2_18_keep_the_finger_on_the_object_contact_point(name, kind):
     chart, xi0 = CHARTS[name]
-    planar = name.startswith("planar")
-    z0, q0, p0 = _initial_state(chart, xi0, planar)
+    z0, q0, p0 = _initial_state(chart, xi0, kind)
     amp = jnp.full(q0.shape, 0.05)
-    zT, worst, (dl_min, dl_max) = _integrate(chart, z0, q0, p0, amp, planar=planar)
+    zT, worst, (dl_min, dl_max) = _integrate(chart, z0, q0, p0, amp, kind=kind)
     assert worst < 1e-9, worst
     # the contact really slid and rolled: xi, theta and dl all changed
     d = chart.dim
@@ -302,12 +320,11 @@ def test_passive_joints_moved_by_2_18_keep_the_finger_on_the_object_contact_poin
     chart.check_domain(zT[:d])
 
 
-@pytest.mark.parametrize("name", ["sphere", "planar_ellipse"])
-def test_dropping_the_pad_term_J_xi_prime_breaks_the_contact_closure(name):
+@pytest.mark.parametrize(("name", "kind"), [("sphere", "3d"), ("planar_ellipse", "planar+y")])
+def test_dropping_the_pad_term_J_xi_prime_breaks_the_contact_closure(name, kind):
     chart, xi0 = CHARTS[name]
-    planar = name.startswith("planar")
-    z0, q0, p0 = _initial_state(chart, xi0, planar)
-    _, worst, _ = _integrate(chart, z0, q0, p0, jnp.full(q0.shape, 0.05), planar=planar,
+    z0, q0, p0 = _initial_state(chart, xi0, kind)
+    _, worst, _ = _integrate(chart, z0, q0, p0, jnp.full(q0.shape, 0.05), kind=kind,
                              drop_J_prime=True)
     assert worst > 1e-5, worst
 
@@ -417,6 +434,13 @@ _XI = jnp.array([0.3, -0.4])
          "rest length l must be finite and positive"),
         (lambda: ck.extended_finger(_SPHERE, _XI, jnp.zeros(3), R0, R0, L_REST, 0.0,
                                     ball="xyz"), "valid: 'xyz_euler', 'hinge_y'"),
+        (lambda: ck.extended_jacobians(jnp.zeros((2, 6, 4)), jnp.tile(R0, (2, 1, 1)), _SPHERE,
+                                       jnp.zeros((2, 2)), jnp.zeros((2, 3)), R0, L_REST,
+                                       jnp.zeros(2), ball=("xyz_euler", "hinge_y")),
+         "same number of angles"),
+        (lambda: ck.extended_jacobians(jnp.zeros((2, 6, 4)), jnp.tile(R0, (2, 1, 1)), _SPHERE,
+                                       jnp.zeros((2, 2)), jnp.zeros((2, 3)), R0, L_REST,
+                                       jnp.zeros(2), ball=("xyz_euler",)), "one per finger"),
         (lambda: ck.extended_finger("sphere", _XI, jnp.zeros(3), R0, R0, L_REST, 0.0),
          "surface chart"),
         (lambda: ck.extended_jacobians(jnp.zeros((2, 6, 4)), jnp.tile(R0, (2, 1, 1)), _SPHERE,
@@ -548,3 +572,40 @@ def test_extended_system_on_mjx_kinematics_agrees_with_mujoco_c(two_arm):
     for name in ("J_tilde", "G_tilde", "J_dl"):
         assert np.abs(np.asarray(getattr(out, name)) - np.asarray(getattr(ref, name))).max() < 1e-10
     assert np.abs(np.asarray(out.residual) - np.asarray(ref_res)).max() < 1e-12
+
+
+def test_planar_world_grasp_closes_the_orientation_loops_with_its_charts():
+    """The planar world's initial grasp (its own charts and IK) seen through this module: the
+    charts reproduce its contact points, hand 1 takes the flipped hinge and hand 2 the plain one,
+    and the pad tip o_k = p_f - (l - dl) n lies on the normal through the contact point (the
+    world leaves a soft-contact gap along n, below a millimetre)."""
+    from armhand_jax.worlds import planar
+
+    balls = ("hinge_y_flipped", "hinge_y_flipped", "hinge_y", "hinge_y")
+    for obj in ("box", "ellipse"):
+        xml, _, meta = planar.build(obj, planar.default_params(obj), None)
+        m = mujoco.MjModel.from_xml_string(xml)
+        d = mujoco.MjData(m)
+        mujoco.mj_resetDataKeyframe(m, d, 0)
+        mujoco.mj_kinematics(m, d)
+        o, c = meta["object"], meta["contacts"]
+        charts = ([S.PlanarRectangleFace(o["half_size"], f) for f in c["faces"]] if obj == "box"
+                  else [S.PlanarEllipse(o["semi_axes"])] * 4)
+        b = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, o["body"])
+        p_o, R_o = d.xpos[b].copy(), d.xmat[b].reshape(3, 3).copy()
+        sites = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, f"tip{f + 1}") for f in range(4)]
+        p_f = np.array([d.site_xpos[i] for i in sites])
+        R_f = np.array([d.site_xmat[i].reshape(3, 3) for i in sites])
+        xi = jnp.asarray(c["xi"])[:, None]
+        for j in range(4):
+            assert np.abs(charts[j].point(xi[j]) - c["point_object"][j]).max() < 1e-15
+        theta = jnp.stack([ck.contact_angles(charts[j], xi[j], R_o, R_f[j], balls[j])
+                           for j in range(4)])
+        res = np.asarray(ck.extended_residual(p_f, R_f, charts, xi, theta, p_o, R_o,
+                                              meta["pad"]["rest_length"],
+                                              jnp.asarray(c["pad_compression"]), balls))
+        n = np.array([R_o @ charts[j].normal(xi[j]) for j in range(4)])
+        along = np.einsum("ij,ij->i", res[:, :3], n)
+        assert np.abs(res[:, 3:]).max() < 1e-12
+        assert np.abs(res[:, :3] - along[:, None] * n).max() < 1e-9
+        assert np.abs(along).max() < 1e-3
