@@ -42,7 +42,7 @@ from armhand_jax import grasp, surfaces
 from armhand_jax.control.base import log_positive, raw_log_positive
 from armhand_jax.control.clik2 import damped_pinv, jacobian_and_rate
 from armhand_jax.errors import InputError
-from armhand_jax.spatial import mat_to_quat, skew
+from armhand_jax.spatial import mat_to_quat, safe_norm, skew
 
 Array = jax.Array
 
@@ -262,10 +262,12 @@ def desired_contact_forces(
     return dict(h_delta=h_delta, wrench=wrench, G=G, f_cEd=f_cEd, f_cId=f_cId)
 
 
-def chart_contacts(chart: surfaces.Chart, xi: Array, R_o: Array) -> tuple[Array, Array, Array]:
+def chart_contacts(chart: surfaces.Chart, xi: Array, R_o: Array, cog: Array | None = None
+                   ) -> tuple[Array, Array, Array]:
     """Contacts on an object surface chart, world frame: (r (N, 3), n (N, 3), dn_dr (N, 3, 3)).
 
-    r_j = R_o c(xi_j) (the chart's origin is taken at the object's CoG), n_j = R_o n(xi_j) the
+    r_j = R_o (c(xi_j) - cog) relative to the object's CoG (``cog`` (3,): its position in the
+    chart's frame, the object body frame; default the origin), n_j = R_o n(xi_j) the
     outward normal and dn_dr_j = R_o E S E^T R_o^T the Weingarten map (E: the orthonormal tangent
     basis of the Gauss frame, S: the chart's shape operator), the derivative of the normal along
     the surface that the surface gradient (4.4) needs. xi: (N, dim) chart coordinates.
@@ -273,10 +275,12 @@ def chart_contacts(chart: surfaces.Chart, xi: Array, R_o: Array) -> tuple[Array,
     if len(_shape(xi)) != 2 or _shape(xi)[1] != chart.dim:
         raise InputError(f"xi must have shape (N, {chart.dim}) for {chart!r}, got {_shape(xi)}")
 
+    c0 = jnp.zeros(3, R_o.dtype) if cog is None else cog
+
     def one(x):
         E = chart.gauss_frame(x)[:, : chart.dim]
         W = E @ chart.curvature(x) @ E.T
-        return R_o @ chart.point(x), R_o @ chart.normal(x), R_o @ W @ R_o.T
+        return R_o @ (chart.point(x) - c0), R_o @ chart.normal(x), R_o @ W @ R_o.T
 
     return jax.vmap(one)(xi)
 
@@ -349,6 +353,7 @@ def direct_force_acceleration(
     K_pf: Array,
     K_q0: Array | float | None = None,
     damping: float = 0.0,
+    null_acc: Array | None = None,
 ) -> Array:
     """Joint acceleration command y (n,) of the direct force controller, (4.6) or (4.7).
 
@@ -362,7 +367,9 @@ def direct_force_acceleration(
     diagonals; K_q0: null-space damping, scalar or (n,) diagonal (redundant case only, default
     0); damping: static lambda >= 0 of the damped pseudo-inverse (0: exact inverse or exact right
     pseudo-inverse; > 0 keeps y and its gradient finite at singular J_p, at the price of a task
-    error of order lambda^2).
+    error of order lambda^2); null_acc: optional (n,) extra internal-motion acceleration a_0,
+    projected as + N(J_p) a_0 (not in the thesis; e.g. a posture spring, see
+    :func:`object_impedance`).
 
     With the exact model the closed loop is M_d pddot + K_d pdot = K_pf p_f, (B.8).
     """
@@ -383,6 +390,10 @@ def direct_force_acceleration(
         raise InputError("K_q0 (null-space damping, (4.7)) needs a redundant J_p (m < n)")
     if K_q0 is not None:
         _require_diag("K_q0", K_q0, n)
+    if null_acc is not None and m == n:
+        raise InputError("null_acc (internal motion) needs a redundant J_p (m < n)")
+    if null_acc is not None:
+        _require("null_acc", null_acc, (n,))
     if damping < 0:
         raise InputError(f"damping must be >= 0, got {damping}")
 
@@ -392,9 +403,12 @@ def direct_force_acceleration(
         return jnp.linalg.solve(J_p, a)
     J_pinv = damped_pinv(J_p, damping)
     y = J_pinv @ a
-    if K_q0 is not None:
+    if K_q0 is not None or null_acc is not None:
+        a0 = jnp.zeros((n,), J_p.dtype) if null_acc is None else null_acc
+        if K_q0 is not None:
+            a0 = a0 - K_q0 * qdot
         null = jnp.eye(n, dtype=J_p.dtype) - J_pinv @ J_p
-        y = y - null @ (K_q0 * qdot)
+        y = y + null @ a0
     return y
 
 
@@ -504,6 +518,8 @@ def control_law(
     planar: bool = False,
     damping: float = 0.0,
     grasp_damping: float = grasp.DEFAULT_DAMPING,
+    length_unit: float = 1.0,
+    null_acc: Array | None = None,
 ) -> tuple[Array, dict[str, Array]]:
     """Joint torques (n,) of the chapter 4 controller, (4.1)-(4.7), and its intermediate values.
 
@@ -513,7 +529,11 @@ def control_law(
     together with the virtual forces f_nabla. The object level is computed in 6-D; ``planar``
     (static) then keeps each fingertip's (x, z) rows, the planar gain shapes of :class:`Gains`
     apply. ``damping`` (static) is the lambda of :func:`direct_force_acceleration`,
-    ``grasp_damping`` that of the grasp pseudo-inverse.
+    ``grasp_damping`` that of the grasp pseudo-inverse. ``length_unit`` (static, metres) is the
+    unit of the displacements p_fc, p_fnabla of (4.6): k_fc and k_fnabla map newtons (and the
+    virtual force, 1/m) to that unit, so p_fc = length_unit k_fc P_n (f_cd - f_c) in metres
+    (1e-3 reads the thesis's gains with millimetres, see :func:`object_impedance`).
+    ``null_acc`` (n,): optional internal-motion acceleration of :func:`direct_force_acceleration`.
 
     Returns (tau, info) with info: h_delta (6,), wrench (6,), f_cEd, f_cId, f_cd (3N,), p_fc,
     p_fnabla (N d,), y (n,).
@@ -528,8 +548,8 @@ def control_law(
     rows = (3 * np.arange(N)[:, None] + dims[None, :]).reshape(-1)
     normals = contacts.normals[:, dims]
     f_c = jnp.reshape(contacts.f_c, (-1,))[rows]
-    p_fc = force_error_term(normals, f_cd[rows], f_c, gains.k_fc)
-    p_fnabla = virtual_force_term(contacts.f_nabla[:, dims], gains.k_fnabla)
+    p_fc = force_error_term(normals, f_cd[rows], f_c, length_unit * gains.k_fc)
+    p_fnabla = virtual_force_term(contacts.f_nabla[:, dims], length_unit * gains.k_fnabla)
 
     J_p = fingers.J_p[rows]
     m, n = _shape(J_p)
@@ -538,9 +558,356 @@ def control_law(
         J_p, fingers.Jdot_qdot[rows], fingers.qdot, p_fc + p_fnabla,
         per_coord(gains.M_d), per_coord(gains.K_d), per_coord(gains.K_pf),
         K_q0=gains.K_q0 if m < n else None, damping=damping,
+        null_acc=null_acc if m < n else None,
     )
     tau = direct_force_torques(fingers.B, fingers.c, fingers.g, y, fingers.J_c[rows], f_c)
     info = dict(h_delta=obj_level["h_delta"], wrench=obj_level["wrench"],
                 f_cEd=obj_level["f_cEd"], f_cId=obj_level["f_cId"], f_cd=f_cd, p_fc=p_fc,
                 p_fnabla=p_fnabla, y=y)
     return tau, info
+
+
+# --------------------------------------------------------------------------------------------
+# contact points from the fingertips: projection onto the object's surface chart
+# --------------------------------------------------------------------------------------------
+
+
+def _projection_newton(chart: surfaces.Chart, s: Array, xi: Array) -> Array:
+    """One Newton step on f(xi) = 1/2 |c(xi) - s|^2 (foot of the normal from s), (dim,).
+
+    The Hessian T^T T + sum_k (c - s) . c_kl is positive for a point outside a convex surface;
+    where it is not (far inside, or beyond the evolute), the Gauss-Newton matrix T^T T is used.
+    """
+    def f(x):
+        d = chart.point(x) - s
+        return 0.5 * jnp.dot(d, d)
+
+    g = jax.grad(f)(xi)
+    H = jax.hessian(f)(xi)
+    T = chart.tangents(xi)
+    gn = T.T @ T
+    lam = jnp.linalg.eigvalsh(H)[0]
+    ok = lam > 1e-3 * jnp.trace(gn) / chart.dim
+    H = jnp.where(ok, H, gn)
+    return xi - jnp.linalg.solve(H, g)
+
+
+def project_to_surface(chart: surfaces.Chart, s: Array, xi: Array, iterations: int = 3) -> Array:
+    """Chart coordinates (N, dim) of the feet of the normals from points s (N, 3) onto the
+    surface (object frame), by ``iterations`` (static) Newton steps from ``xi`` (N, dim).
+
+    For a pad sphere touching a convex object the foot of the normal from its centre is the
+    contact point. Differentiable (a fixed number of steps, no loop on convergence).
+    """
+    def one(si, x):
+        for _ in range(iterations):
+            x = _projection_newton(chart, si, x)
+        return x
+
+    return jax.vmap(one)(s, xi)
+
+
+def initial_contacts(chart: surfaces.Chart, s: Array, iterations: int = 10,
+                     samples: int = 48) -> Array:
+    """Chart coordinates (N, dim) of the points of the surface nearest to s (N, 3), object
+    frame, from scratch: the best of a grid of samples (1-D charts: angle in [-pi, pi); 2-D:
+    latitude in (-1.4, 1.4) x longitude in [-pi, pi)), then Newton (:func:`project_to_surface`).
+    For periodic charts (planar ellipse, sphere, ellipsoid, cylinder angle)."""
+    lon = jnp.linspace(-jnp.pi, jnp.pi, samples, endpoint=False)
+    if chart.dim == 1:
+        grid = lon[:, None]
+    else:
+        lat = jnp.linspace(-1.4, 1.4, max(samples // 4, 3))
+        grid = jnp.stack(jnp.meshgrid(lat, lon, indexing="ij"), -1).reshape(-1, 2)
+    pts = jax.vmap(chart.point)(grid.astype(s.dtype))  # (G, 3)
+    d2 = jnp.sum((s[:, None, :] - pts[None]) ** 2, axis=-1)
+    xi0 = grid.astype(s.dtype)[jnp.argmin(d2, axis=1)]
+    return project_to_surface(chart, s, xi0, iterations)
+
+
+# --------------------------------------------------------------------------------------------
+# desired object trajectory: a rest-to-rest quintic
+# --------------------------------------------------------------------------------------------
+
+
+class ObjectTrajectory(NamedTuple):
+    """A smooth rest-to-rest object motion (4.2.2): from the pose at ``start`` s, a world-frame
+    ``displacement`` (3,) m and ``rotation`` (3,) rotation vector, rad, applied along the quintic
+    s(tau) = 10 tau^3 - 15 tau^4 + 6 tau^5, tau = (t - start) / duration in [0, 1]."""
+
+    displacement: np.ndarray = np.zeros(3)
+    rotation: np.ndarray = np.zeros(3)
+    start: float = 0.0
+    duration: float = 1.0
+
+
+def _quintic(t: Array, start: float, duration: float) -> tuple[Array, Array, Array]:
+    tau = jnp.clip((t - start) / duration, 0.0, 1.0)
+    inside = (t > start) & (t < start + duration)
+    s = tau**3 * (10 - 15 * tau + 6 * tau**2)
+    sd = jnp.where(inside, 30 * tau**2 * (1 - tau) ** 2 / duration, 0.0)
+    sdd = jnp.where(inside, 60 * tau * (1 - tau) * (1 - 2 * tau) / duration**2, 0.0)
+    return s, sd, sdd
+
+
+def object_target(traj: ObjectTrajectory, p0: Array, R0: Array, t: Array) -> ObjectTarget:
+    """The desired object pose, twist and acceleration at time t (world frame) of a trajectory
+    starting at the pose (p0 (3,), R0 (3, 3))."""
+    from armhand_jax.spatial import axis_angle_to_quat, quat_to_mat
+
+    s, sd, sdd = _quintic(jnp.asarray(t, p0.dtype), traj.start, traj.duration)
+    dp = jnp.asarray(traj.displacement, p0.dtype)
+    rv = jnp.asarray(traj.rotation, p0.dtype)
+    R = quat_to_mat(axis_angle_to_quat(s * rv)) @ R0
+    return ObjectTarget(p_od=p0 + s * dp, R_od=R, v_od=jnp.concatenate([sd * dp, sd * rv]),
+                        vdot_od=jnp.concatenate([sdd * dp, sdd * rv]))
+
+
+# --------------------------------------------------------------------------------------------
+# the Controller
+# --------------------------------------------------------------------------------------------
+
+
+class ObjectImpedanceState(NamedTuple):
+    """State of the chapter 4 controller: xi (N, dim) the contacts' chart coordinates (the warm
+    start of the projection); p0 (3,), R0 (3, 3) the object pose the trajectory starts from;
+    q_ref (n,) the joints measured at init (the posture of the optional null-space spring)."""
+
+    xi: Array
+    p0: Array
+    R0: Array
+    q_ref: Array
+
+
+def _pad_geometry(system) -> tuple[np.ndarray, np.ndarray]:
+    """Per finger, in its tip-site frame: the pad sphere's centre at zero compression (N, 3) and
+    the unit slide direction from the tip towards the sphere (N, 3); zeros without a pad."""
+    import mujoco
+
+    m = system.mj_model
+    d = mujoco.MjData(m)
+    mujoco.mj_kinematics(m, d)
+    centres, axes = [], []
+    for f in system.fingers:
+        R_s = d.site_xmat[f.tip_site_id].reshape(3, 3)
+        p_s = d.site_xpos[f.tip_site_id]
+        if f.pad_joint_id < 0:
+            centres.append(np.zeros(3))
+            axes.append(np.zeros(3))
+            continue
+        body = int(m.jnt_bodyid[f.pad_joint_id])
+        spheres = [g for g in range(m.ngeom) if m.geom_bodyid[g] == body
+                   and m.geom_type[g] == mujoco.mjtGeom.mjGEOM_SPHERE]
+        if not spheres:
+            raise InputError(f"finger {f.name!r}: its pad body has no sphere geom to take the "
+                             "contact point from")
+        c0 = R_s.T @ (d.geom_xpos[spheres[0]] - p_s)
+        a = R_s.T @ d.xaxis[f.pad_joint_id]
+        a = a * (1.0 if a @ c0 >= 0 else -1.0)
+        centres.append(c0)
+        axes.append(a / np.linalg.norm(a))
+    return np.array(centres), np.array(axes)
+
+
+def _planar_system(system) -> bool:
+    """Whether every system joint turns or slides in the world x-z plane (hinge axes +-y)."""
+    import mujoco
+
+    m = system.mj_model
+    d = mujoco.MjData(m)
+    mujoco.mj_kinematics(m, d)
+    ids = [j for a in system.arms for j in a.joint_ids] + [
+        j for f in system.fingers for j in f.joint_ids]
+    for j in ids:
+        ax = d.xaxis[j]
+        hinge = m.jnt_type[j] == mujoco.mjtJoint.mjJNT_HINGE
+        if (hinge and abs(abs(ax[1]) - 1) > 1e-9) or (not hinge and abs(ax[1]) > 1e-9):
+            return False
+    return True
+
+
+def _positive_vector(x, size: int, name: str) -> np.ndarray:
+    v = np.asarray(x, dtype=float)
+    try:
+        v = np.broadcast_to(v, (size,)).copy()
+    except ValueError:
+        raise InputError(f"object_impedance: {name} must be a scalar or ({size},), got shape "
+                         f"{v.shape}") from None
+    if not np.all(np.isfinite(v)) or np.any(v <= 0):
+        raise InputError(f"object_impedance: {name} must be positive, got {x}")
+    return v
+
+
+def object_impedance(
+    system,
+    chart: surfaces.Chart,
+    *,
+    M_d=1.0,
+    K_d=900.0,
+    K_pf=800.0,
+    k_fc=30.0,
+    k_fnabla=30.0,
+    K_v=None,
+    K_p=3e3,
+    K_o=12.0,
+    f_o=10.0,
+    K_q0=10.0,
+    trajectory: ObjectTrajectory | None = None,
+    object_start=None,
+    planar: bool | None = None,
+    period: float | None = None,
+    damping: float = 1e-3,
+    grasp_damping: float = grasp.DEFAULT_DAMPING,
+    projection_iterations: int = 3,
+    length_unit: float = 1e-3,
+    null_stiffness: float = 0.0,
+):
+    """The chapter 4 controller (4.1)-(4.7) as a :class:`~armhand_jax.control.base.Controller`;
+    returns ``(controller, params)``.
+
+    Every period, from the measurements only: the nominal fingertip kinematics and its rate
+    (one jvp along qdot), the contact points (the feet of the normals from the pad spheres'
+    centres onto ``chart``, warm-started Newton, :func:`project_to_surface`; the pads' compression
+    is the measured normal force over the nominal pad stiffness), the measured contact forces
+    f_c = -f_n n, the nominal object model ((2.65), :func:`armhand_jax.dynamics.object_dynamics`)
+    and manipulator model ((2.39), :func:`armhand_jax.dynamics.joint_dynamics`), the virtual
+    forces of U (:func:`virtual_forces`), then :func:`control_law`.
+
+    Args:
+      system: the controller's nominal :class:`~armhand_jax.system.System` (never the plant).
+      chart: the object's surface chart (object body frame), e.g. ``surfaces.PlanarEllipse``.
+      M_d, K_d, K_pf: scalars or (N,) per fingertip; k_fc, k_fnabla, f_o: scalars; K_v: (6,)
+        [planar (3,)] (default diag(120, 120, 4) planar, 120/4 per axis in space); K_p: scalar
+        or (3,) [(2,)]; K_o: scalar or (3,) [(1,)]; K_q0: scalar null-space damping of (4.7).
+        Thesis defaults (4.2); K_q0 is not in the thesis.
+      trajectory: the desired object motion (default: hold the initial pose, 4.2.1).
+      object_start: (3,) start position of the trajectory (default: the CoG measured at init).
+      planar: reduce to the x-z plane (default: detected from the joint axes).
+      period: control period in seconds (default: the model timestep).
+      damping: lambda of the fingertip pseudo-inverse (4.7), static; grasp_damping that of G.
+      projection_iterations: Newton steps of the contact projection per period.
+      length_unit: unit (m) of the finger-level displacements p_fc, p_fnabla of (4.6), in which
+        k_fc, k_fnabla are given. Default 1e-3: the thesis's chapter 4 gains read with
+        millimetres (it measures positions in mm, (4.10)); read in metres, k_fc = 30 with the
+        1000 N/m pads of 3.2.4 would close the force loop at about 27 000 1/s, far beyond a 1 kHz
+        control rate, while in millimetres it is 27 1/s. The object-level gains K_p, K_v are SI
+        (K_p = 3000 N/m, K_v = 120 N s/m: a near critically damped 1 kg object).
+      null_stiffness: K_qp (1/s^2) of an optional posture spring on the internal motions,
+        y += N(J_p) (-K_qp (q - q_ref)) with q_ref the joints at init. Not in the thesis (0,
+        the default, is (4.7) as printed): with only the damping K_q0 the internal motions
+        integrate every unmodelled torque (friction, the 90 % link masses) into a drift.
+
+    Returns:
+      ``(controller, params)``; ``params`` is a :class:`Gains` of raw log-gains
+      (gains = exp(params), :func:`params_to_gains`).
+    """
+    from armhand_jax.control.base import Command, Controller
+    from armhand_jax.dynamics import joint_dynamics, object_dynamics
+    from armhand_jax.kinematics import forward_kinematics
+    from armhand_jax.spatial import quat_to_mat
+
+    if not isinstance(chart, surfaces.Chart):
+        raise InputError(f"object_impedance: chart must be a surfaces.Chart, got {chart!r}")
+    if system.object_body_id < 0:
+        raise InputError("object_impedance: the system spec names no object body")
+    N, n = len(system.fingers), system.n
+    planar = _planar_system(system) if planar is None else bool(planar)
+    if K_v is None:
+        K_v = [120.0, 120.0, 4.0] if planar else [120.0] * 3 + [4.0] * 3
+    k = (2, 3, 1) if planar else (3, 6, 3)
+    gains = Gains(
+        M_d=_positive_vector(M_d, N, "M_d"), K_d=_positive_vector(K_d, N, "K_d"),
+        K_pf=_positive_vector(K_pf, N, "K_pf"), k_fc=_positive_vector(k_fc, 1, "k_fc")[0],
+        k_fnabla=_positive_vector(k_fnabla, 1, "k_fnabla")[0],
+        K_v=_positive_vector(K_v, k[1], "K_v"), K_p=_positive_vector(K_p, k[0], "K_p"),
+        K_o=_positive_vector(K_o, k[2], "K_o"), f_o=_positive_vector(f_o, 1, "f_o")[0],
+        K_q0=_positive_vector(K_q0, 1, "K_q0")[0])
+    params = gains_to_params(jax.tree.map(jnp.asarray, gains))
+    traj = ObjectTrajectory() if trajectory is None else trajectory
+    if traj.duration <= 0:
+        raise InputError(f"object_impedance: trajectory duration must be > 0, got "
+                         f"{traj.duration}")
+    dt = float(system.mj_model.opt.timestep) if period is None else float(period)
+    if dt <= 0:
+        raise InputError(f"object_impedance: period must be positive, got {period}")
+    null_stiffness = float(null_stiffness)
+    if not null_stiffness >= 0:
+        raise InputError(f"object_impedance: null_stiffness must be >= 0, got {null_stiffness}")
+    start = None if object_start is None else np.asarray(object_start, dtype=float)
+    if start is not None and start.shape != (3,):
+        raise InputError(f"object_impedance: object_start must have shape (3,), got "
+                         f"{start.shape}")
+
+    m = system.mj_model
+    ob = int(system.object_body_id)
+    pad_c0, pad_axis = _pad_geometry(system)
+    pad_ids = [f.pad_joint_id for f in system.fingers]
+    has_pad = np.array([j >= 0 for j in pad_ids])
+    pad_jnt = np.array([max(j, 0) for j in pad_ids])
+    obj_ipos = np.asarray(m.body_ipos[ob], dtype=float)
+    nu = m.nu
+
+    def kin(q):
+        kk = forward_kinematics(system, q)
+        return kk.tip_pos, kk.tip_rot, kk.tip_jac[:, :3, :].reshape(3 * N, n)
+
+    def object_model(obs):
+        mx = system.model
+        R_o = quat_to_mat(obs.object_quat)
+        cog = obs.object_pos + R_o @ jnp.asarray(obj_ipos, R_o.dtype)
+        w = obs.object_vel[3:]
+        v_cog = jnp.concatenate([obs.object_vel[:3] + jnp.cross(w, cog - obs.object_pos), w])
+        R_i = quat_to_mat(mx.body_iquat[ob].astype(R_o.dtype))
+        B_o, c_o, g_o = object_dynamics(mx.body_mass[ob], mx.body_inertia[ob], R_o @ R_i, v_cog,
+                                        mx.opt.gravity)
+        return ObjectTerms(p_o=cog, R_o=R_o, v_o=v_cog, B_o=B_o, c_o=c_o, g_o=g_o)
+
+    def sphere_centres(obs, tip_pos, tip_rot):
+        """(N, 3) pad sphere centres, object body frame."""
+        mx = system.model
+        k_pad = jnp.where(jnp.asarray(has_pad), mx.jnt_stiffness[jnp.asarray(pad_jnt)], 1.0)
+        dl = jnp.where(jnp.asarray(has_pad), obs.normal_force / k_pad, 0.0)
+        local = jnp.asarray(pad_c0, tip_pos.dtype) - dl[:, None] * jnp.asarray(pad_axis,
+                                                                               tip_pos.dtype)
+        s_world = tip_pos + jnp.einsum("nij,nj->ni", tip_rot, local)
+        R_o = quat_to_mat(obs.object_quat)
+        return (s_world - obs.object_pos) @ R_o
+
+    def init(params, obs) -> ObjectImpedanceState:
+        tip_pos, tip_rot, _ = kin(obs.q)
+        xi = initial_contacts(chart, sphere_centres(obs, tip_pos, tip_rot))
+        o = object_model(obs)
+        p0 = o.p_o if start is None else jnp.asarray(start, o.p_o.dtype)
+        return ObjectImpedanceState(xi=xi, p0=p0, R0=o.R_o, q_ref=obs.q)
+
+    def step(params, state: ObjectImpedanceState, obs, t):
+        g = params_to_gains(params)
+        (tip_pos, tip_rot, J_p), (_, _, J_dot) = jax.jvp(kin, (obs.q,), (obs.qd,))
+        obj = object_model(obs)
+        xi = project_to_surface(chart, sphere_centres(obs, tip_pos, tip_rot), state.xi,
+                                projection_iterations)
+        cog_local = jnp.asarray(obj_ipos, obj.R_o.dtype)
+        r, normals, dn_dr = chart_contacts(chart, xi, obj.R_o, cog_local)
+        f_nabla = grasp.virtual_forces(r, normals, dn_dr)
+        U = grasp.grasp_cost(r, normals)
+        f_c = -obs.normal_force[:, None] * normals
+        jd = joint_dynamics(system, obs.q, obs.qd)
+        fingers = FingerTerms(qdot=obs.qd, J_p=J_p, Jdot_qdot=J_dot @ obs.qd, B=jd.mass,
+                              c=jd.bias - jd.gravity, g=jd.gravity, J_c=J_p)
+        target = object_target(traj, state.p0, state.R0, t)
+        null_acc = None if null_stiffness == 0 else -null_stiffness * (obs.q - state.q_ref)
+        tau, info = control_law(g, obj, target, ContactTerms(r, normals, f_c, f_nabla), fingers,
+                                planar=planar, damping=damping, grasp_damping=grasp_damping,
+                                length_unit=length_unit, null_acc=null_acc)
+        f_nd = -jnp.sum(info["f_cd"].reshape(N, 3) * normals, axis=1)
+        eta, eps = orientation_error(obj.R_o, target.R_od)
+        info = dict(info, grasp_cost=U, f_nabla=f_nabla, xi=xi, contact_points=r + obj.p_o,
+                    normals=normals, normal_force_desired=f_nd,
+                    normal_force_error=f_nd - obs.normal_force, p_od=target.p_od,
+                    object_position_error=target.p_od - obj.p_o,
+                    object_orientation_error=2.0 * jnp.arctan2(safe_norm(eps), jnp.abs(eta)),
+                    tau=tau)
+        new = state._replace(xi=xi)
+        return new, Command(tau=tau, ctrl=jnp.zeros((nu,), tau.dtype)), info
+
+    return Controller(init=init, step=step, period=dt, name="object_impedance"), params
