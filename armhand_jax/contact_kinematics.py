@@ -14,8 +14,9 @@ Frames and symbols (all vectors world frame unless a name says ``_o`` for the ob
   about the contact normal, singular at theta_2 = +-pi/2), or for planar worlds (motion in
   x-z, one angle about y) ``ball="hinge_y"``, R(theta) = R_y(theta_1), when the fingertip
   frame's y axis is the contact frame's y axis, and ``"hinge_y_flipped"``,
-  R(theta) = R_y(theta_1) R_x(pi), when they are opposite (in ``armhand_jax.worlds.planar``
-  the charts' y axis is -y, hand 1's fingertip frames have +y and hand 2's -y);
+  R(theta) = R_y(theta_1) R_x(pi), when they are opposite (the planar charts of
+  ``armhand_jax.surfaces`` have y = +y; in ``armhand_jax.worlds.planar`` hand 1's fingertip
+  frames have +y, "hinge_y", and hand 2's -y, "hinge_y_flipped");
 - the passive joints of the extended finger eta = [xi; theta] (2.18).
 
 The contact kinematics of one finger (2.18):
@@ -481,8 +482,8 @@ def extended_jacobians(J_F: Array, R_f: Array, charts, xi: Array, theta: Array, 
     Args: J_F (N, 6, n) fingertip Jacobians ([linear; angular], world frame), R_f (N, 3, 3)
     fingertip orientations, charts (one chart, or N), xi (N, dim), theta (N, n_theta),
     R_o (3, 3), l rest lengths (scalar or (N,)), dl compressions (N,), ball one name or one
-    per finger (with equal n_theta; a planar world's two hands take "hinge_y_flipped" and
-    "hinge_y").
+    per finger (with equal n_theta; the planar world's hands 1 and 2 take "hinge_y" and
+    "hinge_y_flipped").
     """
     fn = "extended_jacobians"
     if jnp.ndim(J_F) != 3 or tuple(jnp.shape(J_F))[1] != 6:

@@ -19,10 +19,12 @@ expressed in the object frame Sigma_o (thesis 2.3.1). Every chart gives, for one
 Charts: :class:`Sphere`, :class:`Ellipsoid`, :class:`BoxFace` (one chart per face, chosen by a
 static face name), :class:`Cylinder` (lateral surface), and the planar case-study shapes
 :class:`PlanarRectangleFace` and :class:`PlanarEllipse`: one-parameter charts in the x-z plane of
-a planar world (motion in x-z, rotations about y) with the conventions of
-``armhand_jax.worlds.planar``: the tangent is t = n x y, so increasing xi moves the contact
-counter-clockwise in the x-z plane seen with x to the right and z up, and the Gauss frame is
-(t, -y, n); C(xi) is then a multiple of -y (the frame turns negatively about +y).
+a planar world (motion in x-z, rotations about y), whose Gauss frame is (tangent, +y, normal)
+with the tangent t chosen so that t x y = n. Increasing xi therefore moves the contact point in
+the positive sense of rotation about +y (from +z towards +x), and C(xi) is a multiple of +y.
+These are the mirror of the charts recorded by ``armhand_jax.worlds.planar`` (c_u = n x y,
+c_v = -y): a box side's xi here is minus the world's u, and the ellipse's s here is
+pi/2 - theta for the world's theta.
 
 Gauss frame: the columns are x = c_u / |c_u|, z = n and y = z x x. For an orthogonal, right-handed
 chart (sphere, cylinder, box, planar shapes) y = c_v / |c_v| and the frame is exactly (2.8). The
@@ -408,11 +410,11 @@ class Cylinder(Chart):
         return None
 
 
-# Planar rectangle faces in the x-z plane: normal axis (0 = x, 1 = z), sign, and tangent
-# t = n x y (as (tx, tz)): counter-clockwise in the x-z plane seen with x right and z up.
+# Planar rectangle faces in the x-z plane: normal axis (0 = x, 1 = z), sign, and tangent t
+# (as (tx, tz)) with t x y = n, so increasing xi turns positively about +y.
 _PLANAR_FACES: dict[str, tuple[int, float, tuple[float, float]]] = {
-    "+z": (1, 1.0, (-1.0, 0.0)), "-x": (0, -1.0, (0.0, -1.0)),
-    "-z": (1, -1.0, (1.0, 0.0)), "+x": (0, 1.0, (0.0, 1.0)),
+    "+z": (1, 1.0, (1.0, 0.0)), "+x": (0, 1.0, (0.0, -1.0)),
+    "-z": (1, -1.0, (-1.0, 0.0)), "-x": (0, -1.0, (0.0, 1.0)),
 }
 # the planar world's face names
 _PLANAR_ALIASES = {"top": "+z", "bottom": "-z", "left": "-x", "right": "+x"}
@@ -424,10 +426,10 @@ class PlanarRectangleFace(Chart):
     """One side of the planar world's rectangle of ``half_extents`` (hx, hz) in the x-z plane.
 
     ``face`` is "+x", "-x", "+z", "-z" or the planar world's names "right", "left", "top",
-    "bottom" (static). xi (shape (1,)) is the signed distance u from the side's midpoint along
-    the tangent t = n x y: -x on the top, +x on the bottom, +z on the right and -z on the left
-    side (counter-clockwise seen with x to the right and z up), the planar world's convention.
-    Gauss frame (t, -y, n), right-handed. Domain: |xi| <= the side's half length.
+    "bottom" (static). xi (shape (1,)) is the signed distance from the side's midpoint along
+    the tangent t with t x y = n: along +x on the top ("+z"), -z on "+x", -x on the bottom
+    ("-z") and +z on "-x" (the positive sense about +y, from +z towards +x; minus the planar
+    world's u). Gauss frame (t, +y, n). Domain: |xi| <= the side's half length.
     """
 
     half_extents: Array
@@ -476,8 +478,8 @@ class PlanarRectangleFace(Chart):
 
 
 def planar_rectangle_faces(half_extents) -> tuple[PlanarRectangleFace, ...]:
-    """The four side charts of the planar rectangle, in the order +z, -x, -z, +x (top, left,
-    bottom, right: counter-clockwise)."""
+    """The four side charts of the planar rectangle, in the order +z, +x, -z, -x (top, right,
+    bottom, left)."""
     return tuple(PlanarRectangleFace(half_extents, f) for f in _PLANAR_FACES)
 
 
@@ -485,9 +487,10 @@ def planar_rectangle_faces(half_extents) -> tuple[PlanarRectangleFace, ...]:
 @dataclasses.dataclass(frozen=True, eq=False, repr=False)
 class PlanarEllipse(Chart):
     """The planar world's ellipse with ``semi_axes`` (a along x, b along z) in the x-z plane
-    (chapter 4's object: a = 70 mm, b = 28 mm); xi (shape (1,)) is the parametric angle theta
-    with c = (a cos theta, 0, b sin theta), periodic, counter-clockwise seen with x to the
-    right and z up (the planar world's convention). Gauss frame (t, -y, n)."""
+    (chapter 4's object: a = 70 mm, b = 28 mm); xi (shape (1,)) is the angle s with
+    c = (a sin s, 0, b cos s), periodic; s = 0 is the top (+z) and increasing s turns
+    positively about +y (s = pi/2 - theta for the planar world's theta). Gauss frame
+    (t, +y, n)."""
 
     semi_axes: Array
     dim: ClassVar[int] = 1
@@ -499,14 +502,14 @@ class PlanarEllipse(Chart):
 
     def point(self, xi):
         a, b = self.semi_axes[0], self.semi_axes[1]
-        return jnp.stack([a * jnp.cos(xi[0]), jnp.zeros_like(a * xi[0]), b * jnp.sin(xi[0])])
+        return jnp.stack([a * jnp.sin(xi[0]), jnp.zeros_like(a * xi[0]), b * jnp.cos(xi[0])])
 
     def tangents(self, xi):
         a, b = self.semi_axes[0], self.semi_axes[1]
-        return jnp.stack([-a * jnp.sin(xi[0]), jnp.zeros_like(a * xi[0]),
-                          b * jnp.cos(xi[0])])[:, None]
+        return jnp.stack([a * jnp.cos(xi[0]), jnp.zeros_like(a * xi[0]),
+                          -b * jnp.sin(xi[0])])[:, None]
 
     def normal(self, xi):
         a, b = self.semi_axes[0], self.semi_axes[1]
-        g = jnp.stack([b * jnp.cos(xi[0]), jnp.zeros_like(a * xi[0]), a * jnp.sin(xi[0])])
+        g = jnp.stack([b * jnp.sin(xi[0]), jnp.zeros_like(a * xi[0]), a * jnp.cos(xi[0])])
         return g / jnp.linalg.norm(g)  # |g| >= min(a, b) > 0

@@ -61,14 +61,14 @@ def _chain(axes, offs, base=np.eye(3)):
 
 
 FINGER = _chain(_AXES, _OFFS)
-# planar fingers with hinge axes along +y (y_f = +y, opposite to the planar charts' -y: the
-# flipped hinge) and, mounted turned by pi about z, along -y (y_f = -y: the plain hinge), like
-# the planar world's two hands
+# planar fingers with hinge axes along +y (y_f = +y, the planar charts' y: the plain hinge)
+# and, mounted turned by pi about z, along -y (y_f = -y: the flipped hinge), like the planar
+# world's two hands
 _Y_AXES = np.tile([0.0, 1.0, 0.0], (3, 1))
 KINDS = {
     "3d": (FINGER, "xyz_euler"),
-    "planar+y": (_chain(_Y_AXES, _PLANAR_OFFS), "hinge_y_flipped"),
-    "planar-y": (_chain(_Y_AXES, _PLANAR_OFFS, np.diag([-1.0, -1.0, 1.0])), "hinge_y"),
+    "planar+y": (_chain(_Y_AXES, _PLANAR_OFFS), "hinge_y"),
+    "planar-y": (_chain(_Y_AXES, _PLANAR_OFFS, np.diag([-1.0, -1.0, 1.0])), "hinge_y_flipped"),
 }
 
 
@@ -576,12 +576,13 @@ def test_extended_system_on_mjx_kinematics_agrees_with_mujoco_c(two_arm):
 
 def test_planar_world_grasp_closes_the_orientation_loops_with_its_charts():
     """The planar world's initial grasp (its own charts and IK) seen through this module: the
-    charts reproduce its contact points, hand 1 takes the flipped hinge and hand 2 the plain one,
-    and the pad tip o_k = p_f - (l - dl) n lies on the normal through the contact point (the
-    world leaves a soft-contact gap along n, below a millimetre)."""
+    charts reproduce its contact points (with xi = -u on the box, pi/2 - theta on the ellipse),
+    hand 1 takes the plain hinge and hand 2 the flipped one, and the pad tip
+    o_k = p_f - (l - dl) n lies on the normal through the contact point (the world leaves a
+    soft-contact gap along n, below a millimetre)."""
     from armhand_jax.worlds import planar
 
-    balls = ("hinge_y_flipped", "hinge_y_flipped", "hinge_y", "hinge_y")
+    balls = ("hinge_y", "hinge_y", "hinge_y_flipped", "hinge_y_flipped")
     for obj in ("box", "ellipse"):
         xml, _, meta = planar.build(obj, planar.default_params(obj), None)
         m = mujoco.MjModel.from_xml_string(xml)
@@ -596,7 +597,7 @@ def test_planar_world_grasp_closes_the_orientation_loops_with_its_charts():
         sites = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, f"tip{f + 1}") for f in range(4)]
         p_f = np.array([d.site_xpos[i] for i in sites])
         R_f = np.array([d.site_xmat[i].reshape(3, 3) for i in sites])
-        xi = jnp.asarray(c["xi"])[:, None]
+        xi = (-jnp.asarray(c["xi"]) if obj == "box" else np.pi / 2 - jnp.asarray(c["xi"]))[:, None]
         for j in range(4):
             assert np.abs(charts[j].point(xi[j]) - c["point_object"][j]).max() < 1e-15
         theta = jnp.stack([ck.contact_angles(charts[j], xi[j], R_o, R_f[j], balls[j])

@@ -154,7 +154,7 @@ def test_gauss_frames_are_right_handed_orthonormal_with_the_analytic_outward_nor
     # outward: the normal points away from the object's interior (centre at the origin)
     assert np.all(np.einsum("bi,bi->b", n, p) > 0)
     if name in PLANAR:
-        assert np.abs(R[:, :, 1] - np.array([0.0, -1.0, 0.0])).max() < 1e-15
+        assert np.abs(R[:, :, 1] - np.array([0.0, 1.0, 0.0])).max() < 1e-15
         assert np.abs(p[:, 1]).max() == 0.0
 
 
@@ -225,18 +225,18 @@ def test_curvatures_match_closed_forms(sizes, unit):
     assert np.abs(K - np.swapaxes(K, 1, 2)).max() < 1e-9 * np.abs(K).max()
     assert np.abs(np.linalg.det(K) / gauss - 1).max() < 1e-9
     assert np.abs(np.trace(K, axis1=1, axis2=2) / 2 / mean - 1).max() < 1e-9
-    # planar ellipse c = (a cos s, 0, b sin s): kappa = a b / (a^2 sin^2 s + b^2 cos^2 s)^(3/2)
+    # planar ellipse c = (a sin s, 0, b cos s): kappa = a b / (a^2 cos^2 s + b^2 sin^2 s)^(3/2)
     ch, xi, _ = _draw("planar_ellipse", sizes, unit)
     a, b = np.asarray(ch.semi_axes)
     s = np.asarray(xi[:, 0])
-    speed = np.sqrt(a**2 * np.sin(s) ** 2 + b**2 * np.cos(s) ** 2)
+    speed = np.sqrt(a**2 * np.cos(s) ** 2 + b**2 * np.sin(s) ** 2)
     kappa = a * b / speed**3
     g = _geometry(ch, xi)
     K = g["K"][:, 0, 0]
     assert np.abs(K / kappa - 1).max() < 1e-9
-    # counter-clockwise in x-z (x right, z up) is a negative turn about +y: C = -kappa |c'| y
+    # increasing s turns positively about +y: C = kappa |c'| y
     C = g["C"]
-    assert np.abs(C[:, 1, 0] + kappa * speed).max() < 1e-9 * kappa.max()
+    assert np.abs(C[:, 1, 0] - kappa * speed).max() < 1e-9 * kappa.max()
 
 
 @pytest.mark.parametrize("name", ["box+x", "box-z", "planar_rect+x", "planar_rect-z"])
@@ -248,23 +248,25 @@ def test_flat_charts_have_zero_curvature_and_zero_C(name):
     assert np.abs(g["torsion"]).max() == 0.0
 
 
-def test_planar_charts_follow_the_planar_world_convention():
+def test_planar_charts_are_the_mirror_of_the_planar_world_charts():
+    """The planar world records charts with c_u = n x y (box: xi = u; ellipse: theta with
+    (a cos theta, 0, b sin theta)); these charts run the other way: xi = -u, s = pi/2 - theta."""
     from armhand_jax.worlds import planar
 
     for obj in ("box", "ellipse"):
         p = planar.default_params(obj)
         if obj == "box":
-            cases = [(S.PlanarRectangleFace(p["box"]["half_size"], f), f, u)
+            cases = [(S.PlanarRectangleFace(p["box"]["half_size"], f), f, u, -u)
                      for f in ("top", "bottom", "left", "right") for u in (-0.02, 0.0, 0.015)]
         else:
-            cases = [(S.PlanarEllipse(p["ellipse"]["semi_axes"]), None, th)
+            cases = [(S.PlanarEllipse(p["ellipse"]["semi_axes"]), None, th, np.pi / 2 - th)
                      for th in np.linspace(-4, 4, 9)]
-        for chart, face, x in cases:
-            c, n, t = planar.chart(obj, p, x, face)
+        for chart, face, x_world, x in cases:
+            c, n, t = planar.chart(obj, p, x_world, face)
             xi = jnp.array([x])
             assert np.abs(chart.point(xi) - c).max() < 1e-15
             assert np.abs(chart.normal(xi) - n).max() < 1e-15
-            assert np.abs(chart.gauss_frame(xi)[:, 0] - t).max() < 1e-15
+            assert np.abs(chart.gauss_frame(xi)[:, 0] + t).max() < 1e-15
     assert S.PlanarRectangleFace([0.1, 0.05], "top").face == "+z"
 
 
