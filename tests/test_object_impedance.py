@@ -552,3 +552,189 @@ def test_raises_if_normals_do_not_match_the_grasp_matrix():
 def test_raises_if_chart_coordinates_have_the_wrong_shape():
     with pytest.raises(InputError, match=r"\(N, 1\)"):
         oi.virtual_forces(CHARTS["planar_ellipse"], jnp.zeros((4, 2)), jnp.eye(3))
+
+
+# --------------------------------------------------------------------------------------------
+# helpers of the Controller: projection, trajectory, config
+# --------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("name", ["planar_ellipse", "ellipsoid"])
+def test_projection_finds_the_foot_of_the_normal_from_points_off_the_surface(name):
+    chart = CHARTS[name]
+    rng = np.random.default_rng(11)
+    xi_true = _chart_xi(chart, rng)
+    r = jax.vmap(chart.point)(jnp.array(xi_true))
+    n = jax.vmap(chart.normal)(jnp.array(xi_true))
+    d = rng.uniform(0.005, 0.02, size=(4, 1))  # 5-20 mm outside, like a pad sphere's centre
+    s = r + d * n
+    xi = jax.jit(oi.initial_contacts, static_argnums=(2, 3))(chart, s, 10, 48)
+    c = jax.vmap(chart.point)(xi)
+    np.testing.assert_allclose(c, r, atol=1e-10)
+    # and warm-started Newton from a nearby guess converges to the same foot
+    xi2 = oi.project_to_surface(chart, s, jnp.array(xi_true) + 0.05, 4)
+    np.testing.assert_allclose(jax.vmap(chart.point)(xi2), r, atol=1e-9)
+
+
+def test_object_target_is_a_rest_to_rest_quintic():
+    traj = oi.ObjectTrajectory(displacement=np.array([0.05, 0.0, 0.10]),
+                               rotation=np.array([0.0, 0.3, 0.0]), start=0.5, duration=2.5)
+    p0, R0 = jnp.array([0.0, 0.0, 0.15]), jnp.eye(3)
+    f = jax.jit(lambda t: oi.object_target(traj, p0, R0, t))
+    a, b = f(0.2), f(3.5)
+    np.testing.assert_allclose(a.p_od, p0, atol=1e-15)
+    np.testing.assert_allclose(b.p_od, [0.05, 0.0, 0.25], atol=1e-14)
+    np.testing.assert_allclose(b.R_od, _rot([0, 1, 0], 0.3), atol=1e-14)
+    for x in (a, b):
+        np.testing.assert_allclose(x.v_od, 0.0, atol=1e-15)
+        np.testing.assert_allclose(x.vdot_od, 0.0, atol=1e-15)
+    for t in (0.9, 1.75, 2.6):  # velocity and acceleration are the time derivatives
+        h = 1e-5
+        fp, fm, f0 = f(t + h), f(t - h), f(t)
+        np.testing.assert_allclose(f0.v_od[:3], (fp.p_od - fm.p_od) / (2 * h), rtol=1e-7)
+        np.testing.assert_allclose(f0.vdot_od, (fp.v_od - fm.v_od) / (2 * h), rtol=1e-6,
+                                   atol=1e-9)
+        w_fd = np.asarray(fp.R_od @ fm.R_od.T)
+        w_fd = np.array([w_fd[2, 1], w_fd[0, 2], w_fd[1, 0]]) / (2 * h)
+        np.testing.assert_allclose(f0.v_od[3:], w_fd, rtol=1e-6, atol=1e-12)
+
+
+def test_trajectory_from_a_planar_config_reads_dx_dz_dtheta():
+    traj = oi.trajectory_from_config({"start": [0.0, 0.15, 0.0], "displacement": [0.05, 0.1, 0.2],
+                                      "t_start": 0.5, "t_end": 3.0}, planar=True)
+    np.testing.assert_allclose(traj.displacement, [0.05, 0.0, 0.1])
+    np.testing.assert_allclose(traj.rotation, [0.0, 0.2, 0.0])
+    assert traj.start == 0.5 and traj.duration == 2.5
+    from armhand_jax import ConfigError
+
+    with pytest.raises(ConfigError, match="unknown keys"):
+        oi.trajectory_from_config({"displacment": [0, 0, 0]}, planar=True)
+
+
+# --------------------------------------------------------------------------------------------
+# the Controller on the planar world of 4.2 (exact nominal model: the plant's)
+# --------------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def planar_ctrl():
+    from armhand_jax import control, worlds
+    from armhand_jax.sim import sensors as sens
+
+    w = worlds.build({"name": "planar", "object": "ellipse"})
+    ctrl, params = control.make("object_impedance", w.system, w,
+                                {"k_fgrad": 30.0, "k_o": 12.0, "null_stiffness": 400.0})
+    sm = sens.sensor_model(w.system, sens.Noise(enabled=False))
+    return w, ctrl, params, sm, jax.jit(ctrl.init), jax.jit(ctrl.step)
+
+
+def _obs_at(w, sm, qvel_sys=None, obj_vel=None):
+    from armhand_jax.sim import sensors as sens
+
+    m, d = w.mj_model, w.make_data()
+    if qvel_sys is not None:
+        d.qvel[w.system.dof_adr] = qvel_sys
+    if obj_vel is not None:
+        adr = m.jnt_dofadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, "object_x")]
+        d.qvel[adr:adr + 3] = obj_vel
+    mujoco.mj_forward(m, d)
+    obs = sens.truth(sm, sens.raw_from_mujoco(sm, m, d), 0.0)
+    return jax.tree.map(jnp.asarray, obs), d
+
+
+def test_controller_finds_the_contact_points_of_the_initial_grasp(planar_ctrl):
+    w, ctrl, params, sm, init, step = planar_ctrl
+    obs, _ = _obs_at(w, sm)
+    st = init(params, obs)
+    pts = jax.vmap(oi.chart_from_config(None, w).point)(st.xi)
+    np.testing.assert_allclose(pts, w.meta["contacts"]["point_object"], atol=2e-4)
+    _, _, info = step(params, st, obs, 0.0)
+    # the symmetric grasp of the world: the residuals (3.35) vanish, so do U and f_nabla
+    assert float(info["grasp_cost"]) < 1e-8
+    np.testing.assert_allclose(info["f_nabla"], 0.0, atol=1e-4)
+    # f_cId pushes along the inward normals (f_o = 10 N each); f_cEd carries the weight
+    f_cId = np.asarray(info["f_cId"]).reshape(4, 3)
+    np.testing.assert_allclose(f_cId, -10.0 * np.asarray(info["normals"]), atol=1e-3)
+    G = np.asarray(grasp.grasp_matrix(info["contact_points"] - np.asarray(obs.object_pos),
+                                      info["normals"], "hard_finger"))
+    np.testing.assert_allclose((G @ np.asarray(info["f_cEd"]))[[0, 2, 4]],
+                               [0.0, 9.81 * w.meta["object"]["mass"], 0.0], atol=1e-3)
+
+
+def test_controller_torques_equal_the_law_on_mujoco_c_kinematics_and_dynamics(planar_ctrl):
+    w, ctrl, params, sm, init, step = planar_ctrl
+    rng = np.random.default_rng(5)
+    qd = rng.normal(size=14) * 0.3
+    v_obj = np.array([0.02, -0.01, 0.3])  # object_x, object_z, object_rot rates
+    obs, _ = _obs_at(w, sm, qd, v_obj)
+    st = init(params, obs)
+    _, cmd, info = step(params, st, obs, 0.0)
+    # reference terms from MuJoCo C at the controller's convention: system joints at q, qd,
+    # everything else at qpos0 and at rest
+    m = w.mj_model
+    d = mujoco.MjData(m)
+    d.qpos[:] = m.qpos0
+    d.qpos[w.system.qpos_adr] = np.asarray(obs.q)
+    d.qvel[w.system.dof_adr] = qd
+    mujoco.mj_forward(m, d)
+    dof = np.asarray(w.system.dof_adr)
+    M = np.zeros((m.nv, m.nv))
+    mujoco.mj_fullM(m, M, d.qM) if hasattr(d, "qM") else mujoco.mj_fullM(m, d, M)
+    J, Jd = [], []
+    for f in w.system.fingers:
+        jp, jdp = np.zeros((3, m.nv)), np.zeros((3, m.nv))
+        mujoco.mj_jacSite(m, d, jp, None, f.tip_site_id)
+        mujoco.mj_jacDot(m, d, jdp, None, d.site_xpos[f.tip_site_id], f.tip_body_id)
+        J.append(jp[:, dof])
+        Jd.append(jdp[:, dof] @ qd)
+    J, Jdq = np.concatenate(J), np.concatenate(Jd)
+    fin = oi.FingerTerms(qdot=jnp.array(qd), J_p=jnp.array(J), Jdot_qdot=jnp.array(Jdq),
+                         B=jnp.array(M[np.ix_(dof, dof)]), c=jnp.array(d.qfrc_bias[dof]),
+                         g=jnp.zeros(14), J_c=jnp.array(J))
+    # object model (2.65) written out: planar body, CoG at the body origin
+    ob = w.system.object_body_id
+    R_o = np.asarray(d.xmat[ob]).reshape(3, 3)
+    mass, I_y = float(m.body_mass[ob]), float(m.body_inertia[ob][1])
+    v_o = np.array([v_obj[0], 0.0, v_obj[1], 0.0, v_obj[2], 0.0])
+    B_o = np.diag([mass] * 3 + list(m.body_inertia[ob]))
+    obj = oi.ObjectTerms(p_o=obs.object_pos, R_o=jnp.array(R_o), v_o=jnp.array(v_o),
+                         B_o=jnp.array(B_o), c_o=jnp.zeros(6),
+                         g_o=jnp.array([0, 0, 9.81 * mass, 0, 0, 0]))
+    tgt = oi.ObjectTarget(p_od=st.p0, R_od=st.R0, v_od=jnp.zeros(6), vdot_od=jnp.zeros(6))
+    nrm = jnp.asarray(info["normals"])
+    con = oi.ContactTerms(r=info["contact_points"] - obs.object_pos, normals=nrm,
+                          f_c=-obs.normal_force[:, None] * nrm, f_nabla=info["f_nabla"])
+    gains = oi.params_to_gains(params)
+    null = -400.0 * (obs.q - st.q_ref)
+    tau, _ = oi.control_law(gains, obj, tgt, con, fin, planar=True, damping=1e-3,
+                            length_unit=1e-3, null_acc=null)
+    assert I_y > 0 and np.abs(np.asarray(tau)).max() > 1e-2
+    np.testing.assert_allclose(cmd.tau, tau, rtol=1e-7, atol=1e-9)
+
+
+def test_gradients_of_the_controller_torques_wrt_every_gain_are_finite_and_nonzero(planar_ctrl):
+    w, ctrl, params, sm, init, step = planar_ctrl
+    obs, _ = _obs_at(w, sm, np.random.default_rng(6).normal(size=14) * 0.2,
+                     np.array([0.01, 0.02, -0.1]))
+    st = init(params, obs)
+    tilt = Rotation.from_rotvec([0.0, 0.02, 0.0]) * Rotation.from_quat(
+        np.roll(np.asarray(obs.object_quat), -1))
+    obs = obs._replace(normal_force=obs.normal_force + jnp.array([0.3, -0.2, 0.1, -0.4]),
+                       object_pos=obs.object_pos + jnp.array([1e-3, 0.0, -2e-3]),
+                       object_quat=jnp.array(np.roll(tilt.as_quat(), 1)))
+    wts = jnp.array(np.random.default_rng(7).normal(size=14))
+    g = jax.jit(jax.grad(lambda p: jnp.dot(wts, ctrl.step(p, st, obs, 0.3)[1].tau)))(params)
+    for name, gr in g._asdict().items():
+        gr = np.asarray(gr)
+        assert np.all(np.isfinite(gr)), name
+        assert np.all(np.abs(gr) > 1e-10), f"{name}: {gr}"
+
+
+def test_registry_rejects_an_unknown_option_and_names_the_valid_ones(planar_ctrl):
+    from armhand_jax import ConfigError, control
+
+    w = planar_ctrl[0]
+    with pytest.raises(ConfigError, match="K_pf"):
+        control.make("object_impedance", w.system, w, {"K_pff": 800.0})
+    with pytest.raises(ConfigError, match="ellipse"):
+        oi.chart_from_config({"shape": "box", "half_size": [0.07, 0.025]})

@@ -600,9 +600,7 @@ def project_to_surface(chart: surfaces.Chart, s: Array, xi: Array, iterations: i
     contact point. Differentiable (a fixed number of steps, no loop on convergence).
     """
     def one(si, x):
-        for _ in range(iterations):
-            x = _projection_newton(chart, si, x)
-        return x
+        return jax.lax.fori_loop(0, iterations, lambda _, y: _projection_newton(chart, si, y), x)
 
     return jax.vmap(one)(s, xi)
 
@@ -911,3 +909,109 @@ def object_impedance(
         return new, Command(tau=tau, ctrl=jnp.zeros((nu,), tau.dtype)), info
 
     return Controller(init=init, step=step, period=dt, name="object_impedance"), params
+
+
+# --------------------------------------------------------------------------------------------
+# registry: controller "object_impedance" built from a config
+# --------------------------------------------------------------------------------------------
+
+#: Config spellings accepted for the gains (the YAML files write k_fgrad for k_f-nabla and k_o
+#: for the planar rotational stiffness).
+_ALIASES = {"k_fgrad": "k_fnabla", "k_o": "K_o"}
+
+
+def chart_from_config(spec, world=None) -> surfaces.Chart:
+    """The object's surface chart: a :class:`~armhand_jax.surfaces.Chart`, a mapping
+    ``{shape: ellipse, semi_axes: [a, b]}`` (also ``sphere`` with ``radius``, ``ellipsoid`` with
+    ``semi_axes``), or None for the one the world's metadata describes (``meta["object"]``)."""
+    from collections.abc import Mapping
+
+    from armhand_jax.errors import ConfigError
+
+    if isinstance(spec, surfaces.Chart):
+        return spec
+    if spec is None:
+        meta = getattr(world, "meta", None) or {}
+        spec = meta.get("object")
+        if spec is None:
+            raise ConfigError("controller.object_impedance.chart: no chart given and the world "
+                              "has no object metadata")
+    if not isinstance(spec, Mapping):
+        raise ConfigError(f"controller.object_impedance.chart: expected a mapping, got {spec!r}")
+    shape = spec.get("shape")
+    makers = {
+        "ellipse": lambda s: surfaces.PlanarEllipse(jnp.asarray(s["semi_axes"], float)),
+        "sphere": lambda s: surfaces.Sphere(jnp.asarray(s["radius"], float)),
+        "ellipsoid": lambda s: surfaces.Ellipsoid(jnp.asarray(s["semi_axes"], float)),
+    }
+    if shape not in makers:
+        from armhand_jax.errors import closest_first
+
+        opts = ", ".join(repr(v) for v in closest_first(str(shape), makers))
+        raise ConfigError(f"controller.object_impedance.chart.shape: {shape!r} has no smooth "
+                          f"chart for the virtual forces (4.4); valid shapes: {opts}")
+    try:
+        return makers[shape](spec)
+    except KeyError as e:
+        raise ConfigError(f"controller.object_impedance.chart: shape {shape!r} needs {e}") from None
+
+
+def trajectory_from_config(spec, planar: bool) -> ObjectTrajectory | None:
+    """An :class:`ObjectTrajectory` from ``{displacement, rotation, start | t_start, duration |
+    t_end}``; a planar ``displacement`` of 3 numbers is (dx, dz, dtheta_y) as the case-study
+    configs write it."""
+    if spec is None:
+        return None
+    from armhand_jax.errors import ConfigError
+
+    spec = dict(spec)
+    disp = np.asarray(spec.pop("displacement", np.zeros(3)), float)
+    rot = np.asarray(spec.pop("rotation", np.zeros(3)), float)
+    if planar and disp.shape == (3,) and "rotation" not in spec:
+        disp, rot = np.array([disp[0], 0.0, disp[1]]), np.array([0.0, disp[2], 0.0])
+    t0 = float(spec.pop("t_start", spec.pop("start_time", 0.0)))
+    if "t_end" in spec:
+        duration = float(spec.pop("t_end")) - t0
+    else:
+        duration = float(spec.pop("duration", 1.0))
+    spec.pop("start", None)  # the start pose is the one measured at init
+    if spec:
+        raise ConfigError(f"controller.object_impedance.trajectory: unknown keys {sorted(spec)}; "
+                          "valid: displacement, rotation, t_start, t_end, duration, start")
+    if disp.shape != (3,) or rot.shape != (3,) or not duration > 0:
+        raise ConfigError("controller.object_impedance.trajectory: displacement and rotation "
+                          "need 3 entries and the duration must be > 0")
+    return ObjectTrajectory(displacement=disp, rotation=rot, start=t0, duration=duration)
+
+
+def make_from_config(system, world=None, cfg=None):
+    """Factory of the registry: ``(system, world, cfg) -> (controller, params)``.
+
+    ``cfg`` holds the keyword options of :func:`object_impedance` (the gains and the rest),
+    plus ``chart`` (see :func:`chart_from_config`; default from the world's metadata) and
+    ``trajectory`` (:func:`trajectory_from_config`); ``k_fgrad`` and ``k_o`` are accepted for
+    ``k_fnabla`` and ``K_o``. ``planar`` defaults to the world's ``meta["plane"] == "xz"``.
+    """
+    from armhand_jax import control
+
+    cfg = {_ALIASES.get(k, k): v for k, v in dict(cfg or {}).items()}
+    chart = chart_from_config(cfg.pop("chart", None), world)
+    meta = getattr(world, "meta", None) or {}
+    if "planar" not in cfg and "plane" in meta:
+        cfg["planar"] = meta["plane"] == "xz"
+    planar = cfg.get("planar")
+    planar = _planar_system(system) if planar is None else bool(planar)
+    traj = trajectory_from_config(cfg.pop("trajectory", None), planar)
+    valid = control.options_of(object_impedance, skip=2)
+    control.check_options(cfg, [v for v in valid if v != "trajectory"],
+                          "controller.object_impedance")
+    return object_impedance(system, chart, trajectory=traj, **cfg)
+
+
+def _register() -> None:
+    from armhand_jax import control
+
+    control.register("object_impedance", make_from_config, replace=True)
+
+
+_register()
