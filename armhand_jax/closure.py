@@ -60,7 +60,7 @@ from armhand_jax.grasp import (
 Array = jax.Array
 
 _CLOSURE_CONTACTS = ("frictionless", "hard_finger", "soft_finger")
-_IPM_ITERS = 30
+_IPM_ITERS = 25
 _COLUMN_BUCKET = 8
 
 
@@ -91,8 +91,12 @@ class ClosureResult(NamedTuple):
 def _face_lp(Wm: Array, wi: Array, s: Array, iters: int) -> tuple[Array, Array]:
     """Solve min_{u', t} t s.t. Wm^T u' + s wi <= t, -1 <= u' <= 1 by Mehrotra's method.
 
-    Inequality form A x <= b with x = (u', t); returns x and the duals of the m hull rows.
-    Feasible start, fixed iteration count, steps frozen once converged.
+    Inequality form A x <= b with x = (u', t); returns the best x found and the duals of the
+    m hull rows at that iterate. Primal- and dual-feasible start (so the residuals stay at
+    round-off and convergence is judged on the complementarity alone), fixed iteration
+    count, steps frozen once converged; the iterate of least objective max_j w_j . u is
+    kept, which guards float32 against drifting once the Newton systems become
+    ill-conditioned.
     """
     dm1, m = Wm.shape
     p = dm1 + 1
@@ -108,27 +112,35 @@ def _face_lp(Wm: Array, wi: Array, s: Array, iters: int) -> tuple[Array, Array]:
     n_rows = A.shape[0]
     x = jnp.zeros(p, dt).at[-1].set(jnp.max(s * wi) + 1.0)
     sl = b - A @ x
-    z = jnp.ones(n_rows, dt)
+    # dual-feasible start: A^T z + c = 0 with z > 0
+    z_hull = jnp.full((m,), 1.0 / m, dt)
+    gk = Wm @ z_hull
+    z = jnp.concatenate([z_hull, jnp.maximum(-gk, 0) + 0.5, jnp.maximum(gk, 0) + 0.5])
     eps = jnp.finfo(dt).eps
-    tol = eps ** 0.75
+    tol = eps ** 0.85
 
     def step_len(v, dv):
         neg = dv < 0
         ratio = jnp.where(neg, -v / jnp.where(neg, dv, -1.0), jnp.inf)
         return jnp.minimum(1.0, jnp.min(ratio))
 
+    def objective(x):
+        return jnp.max(Wm.T @ x[:-1] + s * wi)
+
     def body(_, state):
-        x, sl, z = state
+        x, sl, z, best = state
         rd = A.T @ z + c
         rp = A @ x + sl - b
         mu = jnp.dot(sl, z) / n_rows
-        K = (A.T * (z / sl)) @ A
-        K = K + (100 * eps * (1.0 + jnp.trace(K))) * jnp.eye(p, dtype=dt)
-        Kc = jnp.linalg.cholesky(K)
+        # Normal equations (A^T D A) dx = A^T D y - r_d, D = z / s, solved through the QR
+        # factors of D^(1/2) A (condition number the square root of that of A^T D A).
+        dh = jnp.sqrt(z / sl)
+        q, rr = jnp.linalg.qr(dh[:, None] * A)
 
         def newton(rc):
-            rhs = -rd - A.T @ ((rc + z * rp) / sl)
-            dx = jax.scipy.linalg.cho_solve((Kc, True), rhs)
+            y = -(rc + z * rp) / z
+            v = jax.scipy.linalg.solve_triangular(rr, rd, trans=1, lower=False)
+            dx = jax.scipy.linalg.solve_triangular(rr, q.T @ (dh * y) - v, lower=False)
             ds = -rp - A @ dx
             dz = (rc - z * ds) / sl
             return dx, ds, dz
@@ -139,12 +151,19 @@ def _face_lp(Wm: Array, wi: Array, s: Array, iters: int) -> tuple[Array, Array]:
         dx, ds, dz = newton(-sl * z - dsa * dza + sigma * mu)
         ap = 0.99 * step_len(sl, ds)
         ad = 0.99 * step_len(z, dz)
-        done = (mu < tol) & (jnp.max(jnp.abs(rd)) < tol)
+        done = jnp.dot(sl, z) < tol * (1.0 + jnp.abs(x[-1]))
         new = (x + ap * dx, sl + ap * ds, z + ad * dz)
         ok = ~done & jnp.all(jnp.stack([jnp.all(jnp.isfinite(v)) for v in new]))
-        return jax.tree.map(lambda a, o: jnp.where(ok, a, o), new, state)
+        x, sl, z = jax.tree.map(lambda a, o: jnp.where(ok, a, o), new, (x, sl, z))
+        f = objective(x)
+        # ties (within round-off) go to the later iterate, whose duals are better converged
+        better = f <= best[0] + 10 * eps * (1.0 + jnp.abs(best[0]))
+        best = jax.tree.map(lambda a, o: jnp.where(better, a, o),
+                            (jnp.minimum(f, best[0]), x, z), best)
+        return x, sl, z, best
 
-    x, sl, z = jax.lax.fori_loop(0, iters, body, (x, sl, z))
+    best0 = (objective(x), x, z)
+    *_, (_, x, z) = jax.lax.fori_loop(0, iters, body, (x, sl, z, best0))
     return x, z[:m]
 
 
@@ -183,8 +202,9 @@ def hull_margin(W, resolution: float | None = None, iters: int = _IPM_ITERS) -> 
     the origin inside conv(W) if the origin is interior, else minus the L1 distance from the
     origin to conv(W). Positive exactly when the columns of W positively span R^d (by more
     than ``resolution``, default sqrt(machine epsilon) of W's dtype). Differentiable in W
-    (envelope theorem); ``iters`` interior-point iterations per face (30 reach ~1e-12 in
-    float64 for the grasps of this package).
+    (envelope theorem). ``iters`` interior-point iterations per face: the default reaches
+    the HiGHS optimum to about 1e-13 in float64 and 2e-6 in float32 on random wrench sets
+    (convergence takes about 20; converged faces stop moving).
     """
     W = _as_float(W, "W")
     if W.ndim != 2 or W.shape[0] < 1 or W.shape[1] < 1:

@@ -199,6 +199,17 @@ def test_interior_point_margin_matches_highs_on_random_wrench_sets(shape):
     assert max(errs) < 1e-9
 
 
+def test_interior_point_margin_is_accurate_in_float32_too():
+    rng = np.random.default_rng(6)
+    errs = []
+    for _ in range(6):
+        W = rng.normal(size=(6, 16)) + rng.normal(size=(6, 1)) * rng.uniform(0, 1.2)
+        m32 = c.hull_margin(jnp.asarray(W, jnp.float32), resolution=0.0)
+        assert m32.dtype == jnp.float32
+        errs.append(abs(float(m32) - highs_l1_margin(W)))
+    assert max(errs) < 2e-5
+
+
 def test_margin_gradient_matches_finite_differences():
     rng = np.random.default_rng(3)
     r, n = tripod(R=1.0)
