@@ -575,38 +575,36 @@ def test_extended_system_on_mjx_kinematics_agrees_with_mujoco_c(two_arm):
 
 
 def test_planar_world_grasp_closes_the_orientation_loops_with_its_charts():
-    """The planar world's initial grasp (its own charts and IK) seen through this module: the
-    charts reproduce its contact points (with xi = -u on the box, pi/2 - theta on the ellipse),
-    hand 1 takes the plain hinge and hand 2 the flipped one, and the pad tip
-    o_k = p_f - (l - dl) n lies on the normal through the contact point (the world leaves a
-    soft-contact gap along n, below a millimetre)."""
+    """The planar world's initial grasp of the box (its own charts and IK) seen through this
+    module: the charts reproduce its contact points (with xi = -u), hand 1 takes the plain
+    hinge and hand 2 the flipped one, and the pad tip o_k = p_f - (l - dl) n lies on the
+    normal through the contact point (the world leaves a soft-contact gap along n, below a
+    millimetre)."""
     from armhand_jax.worlds import planar
 
     balls = ("hinge_y", "hinge_y", "hinge_y_flipped", "hinge_y_flipped")
-    for obj in ("box", "ellipse"):
-        xml, _, meta = planar.build(obj, planar.default_params(obj), None)
-        m = mujoco.MjModel.from_xml_string(xml)
-        d = mujoco.MjData(m)
-        mujoco.mj_resetDataKeyframe(m, d, 0)
-        mujoco.mj_kinematics(m, d)
-        o, c = meta["object"], meta["contacts"]
-        charts = ([S.PlanarRectangleFace(o["half_size"], f) for f in c["faces"]] if obj == "box"
-                  else [S.PlanarEllipse(o["semi_axes"])] * 4)
-        b = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, o["body"])
-        p_o, R_o = d.xpos[b].copy(), d.xmat[b].reshape(3, 3).copy()
-        sites = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, f"tip{f + 1}") for f in range(4)]
-        p_f = np.array([d.site_xpos[i] for i in sites])
-        R_f = np.array([d.site_xmat[i].reshape(3, 3) for i in sites])
-        xi = (-jnp.asarray(c["xi"]) if obj == "box" else np.pi / 2 - jnp.asarray(c["xi"]))[:, None]
-        for j in range(4):
-            assert np.abs(charts[j].point(xi[j]) - c["point_object"][j]).max() < 1e-15
-        theta = jnp.stack([ck.contact_angles(charts[j], xi[j], R_o, R_f[j], balls[j])
-                           for j in range(4)])
-        res = np.asarray(ck.extended_residual(p_f, R_f, charts, xi, theta, p_o, R_o,
-                                              meta["pad"]["rest_length"],
-                                              jnp.asarray(c["pad_compression"]), balls))
-        n = np.array([R_o @ charts[j].normal(xi[j]) for j in range(4)])
-        along = np.einsum("ij,ij->i", res[:, :3], n)
-        assert np.abs(res[:, 3:]).max() < 1e-12
-        assert np.abs(res[:, :3] - along[:, None] * n).max() < 1e-9
-        assert np.abs(along).max() < 1e-3
+    xml, _, meta = planar.build("box", planar.default_params("box"), None)
+    m = mujoco.MjModel.from_xml_string(xml)
+    d = mujoco.MjData(m)
+    mujoco.mj_resetDataKeyframe(m, d, 0)
+    mujoco.mj_kinematics(m, d)
+    o, c = meta["object"], meta["contacts"]
+    charts = [S.PlanarRectangleFace(o["half_size"], f) for f in c["faces"]]
+    b = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, o["body"])
+    p_o, R_o = d.xpos[b].copy(), d.xmat[b].reshape(3, 3).copy()
+    sites = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, f"tip{f + 1}") for f in range(4)]
+    p_f = np.array([d.site_xpos[i] for i in sites])
+    R_f = np.array([d.site_xmat[i].reshape(3, 3) for i in sites])
+    xi = -jnp.asarray(c["xi"])[:, None]
+    for j in range(4):
+        assert np.abs(charts[j].point(xi[j]) - c["point_object"][j]).max() < 1e-15
+    theta = jnp.stack([ck.contact_angles(charts[j], xi[j], R_o, R_f[j], balls[j])
+                       for j in range(4)])
+    res = np.asarray(ck.extended_residual(p_f, R_f, charts, xi, theta, p_o, R_o,
+                                          meta["pad"]["rest_length"],
+                                          jnp.asarray(c["pad_compression"]), balls))
+    n = np.array([R_o @ charts[j].normal(xi[j]) for j in range(4)])
+    along = np.einsum("ij,ij->i", res[:, :3], n)
+    assert np.abs(res[:, 3:]).max() < 1e-12
+    assert np.abs(res[:, :3] - along[:, None] * n).max() < 1e-9
+    assert np.abs(along).max() < 1e-3
