@@ -1,12 +1,15 @@
 """The case-study worlds: structure against the thesis tables, the initial grasp, holding it in
 CPU MuJoCo, one MJX step against mj_step, and the nominal-model mismatch of 4.2."""
 
+import warnings
+
 import mujoco
 import numpy as np
 import pytest
 
 from armhand_jax import ConfigError, worlds
 from armhand_jax.config import load_config
+from armhand_jax.worlds import planar
 
 TABLE_4_1 = {  # link number -> (mass kg, inertia kg m^2, length m)
     **{i: (72e-3, 445e-6, 67.5e-3) for i in (1, 3, 4, 6, 8, 10, 11, 13)},
@@ -114,8 +117,20 @@ def test_ellipse_object_has_the_thesis_mass_and_the_plate_inertia(ellipse_world)
     assert m.body_mass[b] == 1.0
     assert m.body_inertia[b][1] == pytest.approx(1.0 * (0.07**2 + 0.028**2) / 4)
     g = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "object_geom")
-    assert m.geom_type[g] == mujoco.mjtGeom.mjGEOM_ELLIPSOID
-    assert np.allclose(m.geom_size[g][[0, 2]], [0.07, 0.028])
+    assert m.geom_type[g] == mujoco.mjtGeom.mjGEOM_MESH
+    # the prism's section is the polygon tangent to the ellipse (semi-axes 70, 28 mm)
+    mid = m.mesh_vertadr[m.geom_dataid[g]]
+    v = m.mesh_vert[mid:mid + m.mesh_vertnum[m.geom_dataid[g]]]
+    R = np.zeros(9)
+    mujoco.mju_quat2Mat(R, m.geom_quat[g])
+    v = v.astype(float) @ R.reshape(3, 3).T + m.geom_pos[g]  # mesh frame -> object frame
+    v = v[v[:, 1] > 0][:, [0, 2]]
+    assert len(v) == 128
+    assert np.all((v[:, 0] / 0.07) ** 2 + (v[:, 1] / 0.028) ** 2 >= 1.0 - 1e-5)  # outside
+    th = np.linspace(0, 2 * np.pi, 20000)
+    e = np.column_stack([0.07 * np.cos(th), 0.028 * np.sin(th)])
+    gap = np.min(np.linalg.norm(v[:, None] - e[None], axis=2), axis=1)
+    assert gap.max() < 6e-5  # corners within 60 um of the ellipse (128 faces)
     assert [m.jnt_type[_jid(m, n)] for n in ("object_x", "object_z", "object_rot")] == [
         mujoco.mjtJoint.mjJNT_SLIDE, mujoco.mjtJoint.mjJNT_SLIDE, mujoco.mjtJoint.mjJNT_HINGE]
 
@@ -136,10 +151,13 @@ def test_initial_grasp_puts_pads_on_the_chart_points_along_the_normals(which, re
         apex = d.xpos[pad_body] + Rb @ [0, 0, w.params["pad"]["rest_length"]]
         target = p_o + R_o @ c["point_object"][i]
         n = R_o @ c["normal_object"][i]
-        # within the contact margin (minus the soft-contact penetration) along the normal
+        # at the object point, pressed in along the normal by the soft-contact penetration
+        # f / stiffness its force needs (tens of micrometres)
         off = apex - target
         assert np.linalg.norm(off - (off @ n) * n) < 1e-9
-        assert 0 <= off @ n <= w.params["contact"]["margin"] + 1e-12
+        kc = planar.contact_stiffness(w.object, w.params)
+        assert off @ n == pytest.approx(-c["normal_force"][i] / kc, abs=1e-12)
+        assert -2e-4 < off @ n <= 0.0
         assert Rb[:, 2] @ -n == pytest.approx(1.0, abs=1e-9)  # pad axis along the normal
         # pad compression gives the intended normal force: k Δl = f
         dl = d.qpos[m.jnt_qposadr[f.pad_joint_id]]
@@ -250,3 +268,234 @@ def test_unreachable_grasp_is_refused_with_the_hand_named():
     with pytest.raises(ConfigError, match="contacts of hand 1 cannot be reached"):
         worlds.build({"name": "planar", "object": "box",
                       "params": {"object_pos": [0.0, 0.4]}}, {})
+
+
+# ----------------------------------------------------------------------------------------
+# The chapter 5 world
+# ----------------------------------------------------------------------------------------
+WAM_DH = [(0.0, -np.pi / 2, 0.0), (0.0, np.pi / 2, 0.0), (0.045, -np.pi / 2, 0.55),
+          (-0.045, np.pi / 2, 0.0), (0.0, -np.pi / 2, 0.3), (0.0, np.pi / 2, 0.0),
+          (0.0, 0.0, 0.06)]
+
+
+@pytest.fixture(scope="module")
+def wam_world():
+    cfg = load_config("configs/ch5_arm_hand.yaml")
+    return worlds.build(cfg.world, cfg.sim)
+
+
+def _dh_flange(q):
+    """Standard DH forward kinematics of the WAM (base to the tool flange), 4x4."""
+    T = np.eye(4)
+    for (a, al, d), th in zip(WAM_DH, q, strict=True):
+        ct, st, ca, sa = np.cos(th), np.sin(th), np.cos(al), np.sin(al)
+        T = T @ np.array([[ct, -st * ca, st * sa, a * ct], [st, ct * ca, -ct * sa, a * st],
+                          [0, sa, ca, d], [0, 0, 0, 1]])
+    return T
+
+
+def test_wam_arm_follows_the_published_dh_parameters(wam_world):
+    m = wam_world.mj_model
+    d = mujoco.MjData(m)
+    rng = np.random.default_rng(0)
+    palm = _bid(m, "palm")
+    for _ in range(5):
+        q = rng.uniform(-1.0, 1.0, 7)
+        d.qpos[:] = wam_world.qpos0
+        d.qpos[wam_world.system.qpos_adr[:7]] = q
+        mujoco.mj_kinematics(m, d)
+        T = _dh_flange(q)
+        assert np.allclose(d.xpos[palm], T[:3, 3], atol=1e-12)
+        assert np.allclose(d.xmat[palm].reshape(3, 3), T[:3, :3], atol=1e-12)
+
+
+def test_wam_structure_masses_motors_and_sensors(wam_world):
+    w = wam_world
+    m = w.mj_model
+    s = w.system
+    assert s.n == 13 and [f.name for f in s.fingers] == ["F1", "F2", "thumb"]
+    masses = [10.7677, 3.8749, 1.8023, 2.4007, 0.1238, 0.4177, 0.0691]
+    assert [m.body_mass[_bid(m, f"wam_link{i}")] for i in range(1, 8)] == pytest.approx(masses)
+    assert m.nu == 10  # 7 arm motors and one per finger (the spread is fixed)
+    assert list(w.meta["actuated"]) == [True] * 7 + [True, False] * 3
+    assert m.neq == 3 and all(m.eq_type == mujoco.mjtEq.mjEQ_JOINT)
+    assert np.allclose(m.eq_data[:, 1], 1.0 / 3.0)
+    types = {mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_SENSOR, i): m.sensor_type[i]
+             for i in range(m.nsensor)}
+    assert types["wrist_force"] == mujoco.mjtSensor.mjSENS_FORCE
+    assert types["wrist_torque"] == mujoco.mjtSensor.mjSENS_TORQUE
+    site = m.sensor_objid[list(types).index("wrist_force")]
+    assert m.site_bodyid[site] == _bid(m, "palm") and m.body_parentid[_bid(m, "palm")] == _bid(
+        m, "wam_link7")
+    # contacts: the three pads against the object, the object against the table
+    g = lambda n: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, n)  # noqa: E731
+    pairs = {frozenset((int(a), int(b))) for a, b in zip(m.pair_geom1, m.pair_geom2,
+                                                          strict=True)}
+    assert pairs == {frozenset((g(f"f{f}_pad_geom"), g("object_geom"))) for f in (1, 2, 3)} | {
+        frozenset((g("object_geom"), g("table")))}
+    assert np.all(m.geom_contype == 0) and np.all(m.geom_conaffinity == 0)
+
+
+def test_wam_grasp_is_symmetric_and_self_balancing(wam_world):
+    c = wam_world.meta["contacts"]
+    r, n, f = (np.asarray(c[k]) for k in ("point_object", "normal_object", "normal_force"))
+    assert list(f) == [5.0, 5.0, 10.0]
+    # internal forces: the normal parts alone have zero resultant and zero moment about the CoG
+    fc = -f[:, None] * n
+    assert np.abs(fc.sum(0)).max() < 1e-9 and np.abs(np.cross(r, fc).sum(0)).max() < 1e-9
+    # the thumb's contact opposite the mean of F1 and F2 through the CoG
+    assert np.allclose(r[2], -(r[0] + r[1]) / 2, atol=1e-9)
+    # the planned contact forces carry the weight: their sum balances m g
+    W = wam_world.meta["object"]["mass"] * np.array([0, 0, -9.81])
+    assert np.abs(np.asarray(c["force_world"]).sum(0) + W).max() < 1e-9
+
+
+def test_wam_coupling_keeps_distal_at_a_third_of_proximal(wam_world):
+    w = wam_world
+    m, d = w.mj_model, w.make_data()
+    s = w.system
+    d.ctrl[:] = w.ctrl0
+    d.ctrl[7:] += 0.05  # close the fingers a little harder
+    for _ in range(200):
+        mujoco.mj_step(m, d)
+    q = d.qpos[s.qpos_adr]
+    for dist, prox, ratio in w.meta["couplings"]:
+        assert q[dist] == pytest.approx(ratio * q[prox], abs=5e-4)  # a soft equality
+
+
+def test_wam_pd_holds_the_grasp_and_the_wrist_sensor_reads_the_hand_load(wam_world):
+    w = wam_world
+    m, d, s = w.mj_model, w.make_data(), w.system
+    act = np.asarray(w.meta["actuated"])
+    kp = np.array([200.0] * 7 + [20.0] * 3)
+    kd = np.array([2.0] * 7 + [0.05] * 3)
+    ff = np.asarray(w.ctrl0) - d.qfrc_bias[s.dof_adr][act]
+    q0 = np.asarray(w.q0)
+    ob = m.jnt_qposadr[_jid(m, "object_free")]
+    p0 = d.qpos[ob:ob + 3].copy()
+    for _ in range(500):
+        q, qd = d.qpos[s.qpos_adr], d.qvel[s.dof_adr]
+        d.ctrl[:] = d.qfrc_bias[s.dof_adr][act] + ff + kp * (q0 - q)[act] - kd * qd[act]
+        mujoco.mj_step(m, d)
+    assert np.abs(d.qpos[ob:ob + 3] - p0).max() < 1e-3  # held within 1 mm over 0.5 s
+    pads = [m.jnt_qposadr[f.pad_joint_id] for f in s.fingers]
+    forces = w.params["pad"]["stiffness"] * d.qpos[pads]
+    assert np.allclose(forces, [5.0, 5.0, 10.0], rtol=0.03)
+    # the F/T sensor (arm on hand) balances the weight of the hand and the object
+    hand = sum(m.body_mass[_bid(m, b)] for b in w.meta["links"]["hand_bodies"]) + sum(
+        m.body_mass[m.jnt_bodyid[f.pad_joint_id]] for f in s.fingers)
+    load = (hand + w.meta["object"]["mass"]) * 9.81
+    site = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, "wrist_ft")
+    f_world = d.site_xmat[site].reshape(3, 3) @ d.sensordata[:3]
+    assert f_world == pytest.approx([0.0, 0.0, load], abs=0.02 * load)
+
+
+def test_table_lies_just_above_the_objects_bottom_at_the_end_of_the_trajectory(wam_world):
+    meta = wam_world.meta
+    start = np.asarray(meta["trajectory"]["start"])
+    end = start + np.asarray(meta["trajectory"]["displacement"])
+    bottom = end[2] - meta["object"]["half_size"][2]
+    assert meta["table"]["height"] == pytest.approx(bottom + 0.005)
+    assert end == pytest.approx(start + [0.3, 0.0, -0.5])
+
+
+def test_wam_end_pose_of_the_trajectory_is_reachable(wam_world):
+    """The wrist pose that puts the object at the end of the 5.2 trajectory with its x axis
+    along the world x has an IK solution within the joint ranges."""
+    from armhand_jax.worlds import _ik
+
+    w = wam_world
+    m = w.mj_model
+    tr = w.meta["trajectory"]
+    R_end = np.array([[0, 1, 0], [1, 0, 0], [0, 0, -1.0]])  # palm: x_o = y_p along world x
+    centre = np.asarray(tr["start"]) - np.asarray(tr["palm_start"])
+    p_end = np.asarray(tr["palm_start"]) + np.asarray(tr["displacement"])
+    # the object centre sits at the same palm-frame offset at the end
+    off_palm = np.asarray(tr["palm_rot_start"]).T @ centre
+    p_end = np.asarray(tr["start"]) + np.asarray(tr["displacement"]) - R_end @ off_palm
+    palm = _bid(m, "palm")
+    targets = [_ik.Target(palm, np.zeros(3), p_end, np.array([0, 0, 1.0]), R_end[:, 2], 0.3),
+               _ik.Target(palm, np.zeros(3), p_end, np.array([1.0, 0, 0]), R_end[:, 0], 0.3)]
+    arm = list(w.system.arms[0].joint_ids)
+    qpos, res = _ik.solve(m, np.asarray(w.qpos0), targets, arm, posture=np.asarray(w.q0[:7]))
+    assert res < 1e-8
+    q = qpos[w.system.qpos_adr[:7]]
+    assert np.all(q > m.jnt_range[arm, 0]) and np.all(q < m.jnt_range[arm, 1])
+
+
+def test_human_wrench_is_a_smooth_push_pull_on_the_handle():
+    import jax
+    import jax.numpy as jnp
+
+    from armhand_jax.worlds.wam import human_force, human_wrench
+
+    p = {"t_start": 1.0, "t_end": 3.0, "amplitude": 10.0, "lobes": 2,
+         "direction": [2.0, 0.0, 0.0]}
+    assert np.allclose(human_force(0.5, p), 0.0) and np.allclose(human_force(3.5, p), 0.0)
+    # closed form: 10 sin(2 pi s) sin(pi s)^2 along x
+    for t in (1.3, 1.9, 2.4):
+        s = (t - 1.0) / 2.0
+        assert human_force(t, p)[0] == pytest.approx(
+            10.0 * np.sin(2 * np.pi * s) * np.sin(np.pi * s) ** 2)
+    assert human_force(1.5, p)[0] > 0 > human_force(2.5, p)[0]  # a push, then a pull
+    r = jnp.array([0.0, 0.1, 0.0])
+    wr = human_wrench(1.5, p, r)
+    assert np.allclose(wr[3:], np.cross(np.asarray(r), np.asarray(wr[:3])))
+    g = jax.grad(lambda a: human_wrench(1.7, {**p, "amplitude": a}, r)[0])(10.0)
+    assert g == pytest.approx(float(human_force(1.7, p)[0]) / 10.0)
+    dt = jax.grad(lambda t: human_force(t, p)[0])
+    assert abs(dt(1.0)) < 1e-9 and abs(dt(3.0)) < 1e-9  # smooth at both ends
+
+
+def test_wam_nominal_model_scales_arm_hand_and_object_masses(wam_world):
+    nom = worlds.nominal_model(wam_world, {"link_mass": 0.9, "object_mass": 0.95,
+                                           "link_length": [1.0] * 7})
+    m = wam_world.mj_model
+    for i in range(1, 8):
+        b = _bid(m, f"wam_link{i}")
+        assert nom.body_mass[b] == pytest.approx(0.9 * m.body_mass[b])
+    assert nom.body_mass[_bid(m, "palm")] == pytest.approx(0.9 * m.body_mass[_bid(m, "palm")])
+    ob = _bid(m, "object")
+    assert nom.body_mass[ob] == pytest.approx(0.95 * m.body_mass[ob])
+
+
+# ----------------------------------------------------------------------------------------
+# MJX: one compiled step per world agrees with MuJoCo C
+# ----------------------------------------------------------------------------------------
+def _mjx_matches_mujoco(world, steps=10):
+    import jax
+    import jax.numpy as jnp
+    from mujoco import mjx
+
+    m = world.mj_model
+    d = world.make_data()
+    d.ctrl[:] = world.ctrl0
+    with warnings.catch_warnings():  # the ellipse prism's caps (never touched in the plane)
+        warnings.filterwarnings("ignore", message=".*coplanar face with more than 20")
+        mx = mjx.put_model(m, impl="jax")
+    dx = mjx.put_data(m, d, impl="jax")
+    step = jax.jit(mjx.step)
+    for _ in range(steps):
+        dx = step(mx, dx)
+        mujoco.mj_step(m, d)
+    qpos, qvel = np.asarray(dx.qpos), np.asarray(dx.qvel)
+    assert np.all(np.isfinite(qpos)) and jnp.all(jnp.isfinite(dx.qacc))
+    assert np.abs(qpos - d.qpos).max() < 1e-9
+    assert np.abs(qvel - d.qvel).max() < 1e-6 * max(1.0, np.abs(d.qvel).max())
+    # the contacts MJX found are MuJoCo's (pads against the object)
+    dist = np.asarray(dx._impl.contact.dist)
+    assert np.sum(dist < 0) == d.ncon
+
+
+def test_mjx_steps_the_planar_ellipse_world_like_mujoco(ellipse_world):
+    _mjx_matches_mujoco(ellipse_world)
+
+
+@pytest.mark.slow
+def test_mjx_steps_the_planar_box_world_like_mujoco(box_world):
+    _mjx_matches_mujoco(box_world)
+
+
+@pytest.mark.slow
+def test_mjx_steps_the_wam_world_like_mujoco(wam_world):
+    _mjx_matches_mujoco(wam_world)

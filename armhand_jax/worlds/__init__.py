@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 import types
+import warnings
 from collections.abc import Mapping
 from typing import Any
 
@@ -170,7 +171,11 @@ def build(world_cfg: Mapping, sim_cfg: Mapping | None = None) -> World:
         m = mujoco.MjModel.from_xml_string(xml)
     except ValueError as e:  # a parameter MuJoCo refuses (negative mass, ...)
         raise ConfigError(f"world {name!r}: MuJoCo refused the generated model: {e}") from None
-    system = System.from_model(m, spec)
+    with warnings.catch_warnings():
+        # MJX notes that the ellipse prism's caps have more than 20 coplanar vertices; the caps
+        # (normal to the plane of motion) are never touched by the in-plane pads.
+        warnings.filterwarnings("ignore", message=".*coplanar face with more than 20")
+        system = System.from_model(m, spec)
     d = mujoco.MjData(m)
     mujoco.mj_resetDataKeyframe(m, d, 0)
     return World(

@@ -87,10 +87,10 @@ DEFAULTS: dict = {
         "condim": 3,
         "solref": [0.002, 1.0],   # stiff contact: the pad spring is the compliance
         "solimp": [0.99, 0.999, 0.0005, 0.5, 2.0],
-        # Contacts are detected (and push) below this distance, in MuJoCo and MJX alike; a
-        # positive margin makes touching contacts robust to round-off. The initial grasp puts
-        # the pads at the margin less the small soft-contact penetration of their force.
-        "margin": 5e-4,
+        # Contacts act below this distance. MJX's sphere-box contact ignores a positive
+        # margin, so keep 0: the initial grasp then puts each pad at the small soft-contact
+        # penetration f / stiffness its force needs (see contact_stiffness).
+        "margin": 0.0,
     },
     "box": {                   # the cardboard box of 3.2 (dimensions and mass not in the thesis)
         "mass": 0.05,                 # a light cardboard box
@@ -102,6 +102,14 @@ DEFAULTS: dict = {
         "mass": 1.0,
         "semi_axes": [0.07, 0.028],   # m, along x and z
         "thickness": 0.02,
+        # "mesh": a convex prism whose 128 faces are tangent to the ellipse at equally spaced
+        # normal directions (normals within +-1.4 deg, corners within 55 um of the ellipse).
+        # MJX's sphere-ellipsoid contact (an approximate SDF and 10 gradient steps) misplaces
+        # these contacts by 30-50 um and 3-6 deg, which the stiff pad contacts turn into
+        # newtons of disagreement with MuJoCo; sphere-mesh contacts agree. "ellipsoid" keeps the
+        # exact primitive (CPU MuJoCo only, in practice).
+        "geom": "mesh",
+        "facets": 128,
         # Printed as 10 kg m^2, which is 7000 times a uniform elliptic plate's m (a^2 + b^2) / 4
         # = 1.42e-3 kg m^2 of this mass and size: a typo (likely 10 kg cm^2 = 1e-3 kg m^2).
         # None means the uniform plate's value; set 10.0 to use the printed number.
@@ -213,6 +221,42 @@ def chart(obj: str, p: Mapping, xi: float, face: str | None = None):
     return c, n, t
 
 
+def ellipse_polygon(a: float, b: float, n: int):
+    """The convex polygon of ``n`` edges tangent to the ellipse (x/a)^2 + (z/b)^2 = 1 at the
+    points of outward normal angle phi_k = 2 pi k / n.
+
+    Returns (vertices (n, 2) as (x, z): vertex k joins edge k and edge k+1, edge normals
+    (n, 2), edge offsets h (n,): edge k is the line n_k . x = h_k).
+    """
+    if n < 8:
+        raise ConfigError(f"world.params.ellipse.facets: at least 8, got {n}")
+    phi = 2 * np.pi * np.arange(n) / n
+    nrm = np.column_stack([np.cos(phi), np.sin(phi)])
+    h = np.sqrt((a * nrm[:, 0]) ** 2 + (b * nrm[:, 1]) ** 2)
+    nxt = np.roll(np.arange(n), -1)
+    verts = np.empty((n, 2))
+    for k in range(n):
+        A = np.stack([nrm[k], nrm[nxt[k]]])
+        verts[k] = np.linalg.solve(A, [h[k], h[nxt[k]]])
+    return verts, nrm, h
+
+
+def surface_contact(obj: str, p: Mapping, xi: float, face: str | None = None):
+    """Where the world's object geom is touched at chart coordinate ξ: (point, outward normal,
+    tangent) in the object frame. The chart itself for the box and the ellipsoid; for the
+    ellipse prism, the chart point pushed out onto the tangent face of nearest normal."""
+    c, n, t = chart(obj, p, xi, face)
+    if obj != "ellipse" or p["ellipse"]["geom"] != "mesh":
+        return c, n, t
+    o = p["ellipse"]
+    N = int(o["facets"])
+    _, nrm, h = ellipse_polygon(*o["semi_axes"], N)
+    k = int(np.round(np.arctan2(n[2], n[0]) / (2 * np.pi / N))) % N
+    nk = np.array([nrm[k, 0], 0.0, nrm[k, 1]])
+    point = c + (h[k] - nk @ c) * nk
+    return point, nk, np.cross(nk, _Y)
+
+
 # ----------------------------------------------------------------------------------------
 # MJCF
 # ----------------------------------------------------------------------------------------
@@ -297,10 +341,13 @@ def _object_xml(obj: str, p: Mapping) -> str:
         hx, hz = o["half_size"]
         geom = (f'<geom name="object_geom" type="box" size="{fmt([hx, t / 2, hz])}" '
                 f'contype="0" conaffinity="0" mass="0" rgba="0.8 0.65 0.4 1"/>')
-    else:
+    elif o["geom"] == "ellipsoid":
         a, b = o["semi_axes"]
         geom = (f'<geom name="object_geom" type="ellipsoid" size="{fmt([a, t / 2, b])}" '
                 f'contype="0" conaffinity="0" mass="0" rgba="0.8 0.65 0.4 1"/>')
+    else:
+        geom = ('<geom name="object_geom" type="mesh" mesh="ellipse_prism" contype="0" '
+                'conaffinity="0" mass="0" rgba="0.8 0.65 0.4 1"/>')
     joints = "".join(
         f'  <joint name="object_{nm}" type="{ty}" axis="{ax}" stiffness="{fmt(k[i])}" '
         f'damping="{fmt(c[i])}" springref="{fmt(ref[i])}" limited="false"/>\n'
@@ -315,6 +362,18 @@ def _object_xml(obj: str, p: Mapping) -> str:
         f'  <site name="object_site" size="0.004"/>\n'
         f"</body>\n"
     )
+
+
+def _asset_xml(obj: str, p: Mapping) -> str:
+    if obj != "ellipse" or p["ellipse"]["geom"] != "mesh":
+        return ""
+    o = p["ellipse"]
+    v, _, _ = ellipse_polygon(*o["semi_axes"], int(o["facets"]))
+    t = o["thickness"] / 2
+    verts = np.concatenate([np.column_stack([v[:, 0], np.full(len(v), y), v[:, 1]])
+                            for y in (-t, t)])
+    return (f'  <asset>\n    <mesh name="ellipse_prism" vertex="{fmt(verts.ravel())}"/>\n'
+            "  </asset>\n")
 
 
 def mjcf(obj: str, p: Mapping, sim: Mapping | None, keyframe: str = "") -> str:
@@ -334,6 +393,7 @@ def mjcf(obj: str, p: Mapping, sim: Mapping | None, keyframe: str = "") -> str:
         f'  <compiler angle="radian" autolimits="true"/>\n'
         f"  {option_block(sim, p['gravity'])}\n"
         f'  <visual><global offwidth="1280" offheight="960"/></visual>\n'
+        f"{_asset_xml(obj, p)}"
         f"  <worldbody>\n"
         f'    <light pos="0 -1 1" dir="0 1 -1"/>\n'
         f'    <camera name="front" pos="0 -0.9 0.12" xyaxes="1 0 0 0 0 1"/>\n'
@@ -409,7 +469,7 @@ def grasp_targets(obj: str, p: Mapping) -> dict:
                           "(fingers 1-4)")
     pts, nrm, tan = [], [], []
     for i in range(4):
-        c, n, t = chart(obj, p, float(g["xi"][i]), g["faces"][i])
+        c, n, t = surface_contact(obj, p, float(g["xi"][i]), g["faces"][i])
         pts.append(c)
         nrm.append(n)
         tan.append(t)
@@ -531,7 +591,9 @@ def build(obj: str, p: Mapping, sim: Mapping | None) -> tuple[str, dict, dict]:
                    "pos0": list(p["object_pos"]), "angle0": float(p["object_angle"]),
                    "chart": ("box faces: xi = u along the face from its centre, c_u = n x y"
                              if obj == "box" else
-                             "ellipse: xi = theta, c = (a cos theta, 0, b sin theta)")},
+                             "ellipse: xi = theta, c = (a cos theta, 0, b sin theta)"),
+                   "geom_type": ("box" if obj == "box" else o["geom"]),
+                   "facets": (None if obj == "box" else int(o["facets"]))},
         "contacts": {
             "fingers": ["finger1", "finger2", "finger3", "finger4"],
             "xi": tg["xi"], "faces": tg["faces"],
