@@ -90,6 +90,14 @@ def test_predictions_of_the_two_layers_follow_3_11_and_3_15():
     np.testing.assert_allclose(np.asarray(out), [[0.5, 0.2, 0.3], [0.6, 0.2, 2.3]])
 
 
+def test_tasks_can_start_in_the_stack_with_rho_fading_in_from_zero():
+    st = supervisor_init(3, rho=0.0)
+    np.testing.assert_array_equal(np.asarray(st.active), [1.0, 1.0, 1.0])
+    np.testing.assert_array_equal(np.asarray(st.rho), [0.0, 0.0, 0.0])
+    r = rho_step(st.rho, st.active, 10.0, 0.01)
+    np.testing.assert_allclose(np.asarray(r), 1 - np.exp(-0.1))  # (3.19) with tau = 0
+
+
 def test_supervisor_params_reject_thresholds_in_the_wrong_order():
     with pytest.raises(InputError, match="cost_low"):
         supervisor_params(cost_high=0.1, cost_low=0.2, mu=10.0)

@@ -4,9 +4,11 @@
 object ``box``) into a :class:`~armhand_jax.planner.PlannerModel` with the thesis's tasks and
 constraints and a :class:`~armhand_jax.planner.PlannerParams` with the parameters of 3.2.4:
 
-- q~ = [q (14); xi_1, theta_1, ..., xi_4, theta_4]: each contact has one chart coordinate on a
-  box side (:class:`~armhand_jax.surfaces.PlanarRectangleFace`) and one ball angle about y
-  (``ball="hinge_y"``), so n~ = 22 and W = diag(4 on the arm joints, 1 elsewhere);
+- q~ = [q (14); eta]: every contact has a ball angle theta_j about y (``ball="hinge_y"``); the
+  contacts of fingers 3 and 4, which slide (3.2.1), also have their chart coordinate xi_j on a
+  box side (:class:`~armhand_jax.surfaces.PlanarRectangleFace`), while fingers 1 and 2 keep
+  theirs constant ((3.38) calls xi_1, xi_2 "constant values"): eta = [theta_1, theta_2, xi_3,
+  theta_3, xi_4, theta_4], n~ = 20, W = diag(4 on the arm joints, 1 elsewhere);
 - main task: the object pose seen through each extended finger (x, z and the angle about y),
   J~ (12 x 22) and G~ (12 x 12) the planar rows of (3.2) from
   :func:`armhand_jax.contact_kinematics.extended_finger`, the quaternion error of (3.6),
@@ -45,9 +47,9 @@ from armhand_jax.planner.plan import MainTask, PlannerModel, PlannerParams
 from armhand_jax.planner.supervisor import supervisor_params
 from armhand_jax.planner.tasks import (
     collision_cost,
+    frictionless_residuals,
     joint_limit_cost,
     manipulability_index_sets,
-    moment_residual_task,
     simplified_manipulability_task,
     symmetric_grasp_task,
 )
@@ -65,8 +67,9 @@ class Ch3Problem(NamedTuple):
     params: PlannerParams
     q_tilde0: np.ndarray  # (22,) initial [q; eta]
     eta0: np.ndarray  # (8,)
-    xi_index: np.ndarray  # (4, 1) positions of xi_j in q~
-    theta_index: np.ndarray  # (4, 1) positions of theta_j in q~
+    xi_index: np.ndarray  # (4,) positions of xi_j in q~ (-1: a fixed contact, xi constant)
+    theta_index: np.ndarray  # (4,) positions of theta_j in q~
+    xi_fixed: np.ndarray  # (4,) the constant xi of the fixed contacts (initial values)
     charts: tuple  # PlanarRectangleFace per finger
     f_d: np.ndarray  # (4,) desired compressive normal forces
     push_directions: Any  # q~ -> (4, 3) world-frame push directions (-outward normals)
@@ -117,7 +120,9 @@ def ch3_problem(
     damping: float = 1e-4,
     task_damping: float = 1e-6,
     arm_weight: float = 4.0,
+    passive_weight: float = 1.0,
     pad_model: str = "sphere",
+    sliding: Sequence[int] = (2, 3),
     printed_joint_cost: bool = False,
 ) -> Ch3Problem:
     """Build the 3.2 planning problem for the planar world (``meta`` = ``World.meta``, ``q0`` the
@@ -161,8 +166,24 @@ def ch3_problem(
     p_od = jnp.array([x0, 0.0, z0])
     R_od = _rot_y(jnp.asarray(float(obj["angle0"])))
 
-    xi_index = (n + 2 * np.arange(N))[:, None]
-    th_index = xi_index + 1
+    sliding = tuple(int(j) for j in sliding)
+    xi_index, th_index, k = np.full(N, -1), np.zeros(N, dtype=int), n
+    for j in range(N):
+        if j in sliding:
+            xi_index[j], k = k, k + 1
+        th_index[j], k = k, k + 1
+    n_eta = k - n
+    pts = np.asarray(con["point_object"], float)
+    xi0 = np.array([float(np.asarray(charts[j].tangents(jnp.zeros(1)))[:, 0] @ pts[j])
+                    for j in range(N)])
+
+    def xi_of(q_tilde, j):
+        if xi_index[j] < 0:
+            return jnp.asarray(xi0[j : j + 1], dtype=q_tilde.dtype)
+        return q_tilde[xi_index[j] : xi_index[j] + 1]
+
+    def xis(q_tilde):
+        return jnp.stack([xi_of(q_tilde, j) for j in range(N)])
 
     # The hinge_y ball needs finger frames whose y axis is the world's +y; arm 2 is arm 1 turned
     # by pi about the vertical, so its tip frames have y along -y: turn them by pi about their z
@@ -186,7 +207,7 @@ def ch3_problem(
     def poses(q_tilde, p_f, R_f):
         ps, Rs = [], []
         for j in range(N):
-            xi, th = q_tilde[xi_index[j]], q_tilde[th_index[j]]
+            xi, th = xi_of(q_tilde, j), q_tilde[th_index[j] : th_index[j] + 1]
             R_c = R_f[j] @ ball_rotation(th, "hinge_y")
             R_o = R_c @ charts[j].gauss_frame(xi).T
             ps.append(consistent_object_position(charts[j], xi, R_o, p_f[j], l_m[j], dl_m[j]))
@@ -202,10 +223,11 @@ def ch3_problem(
         p_o, R_o = poses(q_tilde, p_f, R_f)
         J_rows, J_eta, G, err = [], [], [], []
         for j in range(N):
-            xi, th = q_tilde[xi_index[j]], q_tilde[th_index[j]]
+            xi, th = xi_of(q_tilde, j), q_tilde[th_index[j] : th_index[j] + 1]
             ef = extended_finger(charts[j], xi, th, R_o[j], R_f[j], l_m[j], dl_m[j], "hinge_y")
             J_rows.append(J_F[j][ROWS])
-            J_eta.append(ef.J_eta[ROWS])
+            cols = slice(0, 2) if xi_index[j] >= 0 else slice(1, 2)  # [xi, theta] or [theta]
+            J_eta.append(ef.J_eta[ROWS][:, cols])
             G.append(ef.G[np.ix_(ROWS, ROWS)])
             err.append(object_pose_error(p_od, R_od, p_o[j], R_o[j])[ROWS])
         J = jnp.concatenate([jnp.concatenate(J_rows), _block_diag(J_eta)], axis=1)
@@ -218,9 +240,12 @@ def ch3_problem(
         return c, nn
 
     sets = manipulability_index_sets(system)
-    sym_index = xi_index[2:, 0]
+    if any(xi_index[j] < 0 for j in (2, 3)):
+        raise ConfigError("ch3_problem: fingers 3 and 4 must slide (they carry the symmetric-grasp "
+                          f"task), got sliding={sliding}")
+    sym_index = xi_index[2:]
     tasks = (
-        lambda q, p: moment_residual_task(q, contact_fn, xi_index),
+        lambda q, p: frictionless_residuals(*contact_fn(xis(q)))[1][None],
         lambda q, p: symmetric_grasp_task(q, sym_index, p["xi_d"], p["xi_bar"]),
         lambda q, p: simplified_manipulability_task(q, sets, p["w_d"], p["w_bar"]),
     )
@@ -234,12 +259,13 @@ def ch3_problem(
 
     # initial contact variables from the world's initial grasp
     _, R_f0, _ = fingers(q0)
-    pts = np.asarray(con["point_object"], float)
-    xi0 = np.array([float(np.asarray(charts[j].tangents(jnp.zeros(1)))[:, 0] @ pts[j])
-                    for j in range(N)])
     th0 = np.array([float(contact_angles(charts[j], jnp.array([xi0[j]]), R_od, R_f0[j],
                                          "hinge_y")[0]) for j in range(N)])
-    eta0 = np.stack([xi0, th0], axis=1).reshape(-1)
+    eta0 = np.zeros(n_eta)
+    for j in range(N):
+        if xi_index[j] >= 0:
+            eta0[xi_index[j] - n] = xi0[j]
+        eta0[th_index[j] - n] = th0[j]
     if xi_d is None:  # mirror images of fingers 1 and 2 about the object's vertical axis
         mirror = pts[:2] * np.array([-1.0, 1.0, 1.0])
         xi_d = [float(np.asarray(charts[2 + i].tangents(jnp.zeros(1)))[:, 0] @ mirror[i])
@@ -259,12 +285,13 @@ def ch3_problem(
         task_damping=f(task_damping),
         supervisor=supervisor_params(cost_high, cost_low, mu),
     )
-    model = PlannerModel(main=main, tasks=tasks, costs=costs,
-                         weights=whole_system_weights(system, 2 * N, arm_weight))
+    weights = whole_system_weights(system, n_eta, arm_weight)
+    weights[n:] = passive_weight
+    model = PlannerModel(main=main, tasks=tasks, costs=costs, weights=weights)
 
     def push_directions(q_tilde):
-        return jnp.stack([-(R_od @ charts[j].normal(q_tilde[xi_index[j]])) for j in range(N)])
+        return jnp.stack([-(R_od @ charts[j].normal(xi_of(q_tilde, j))) for j in range(N)])
 
     return Ch3Problem(model, params, np.concatenate([np.asarray(q0), eta0]), eta0, xi_index,
-                      th_index, charts, f_d, push_directions, finger_points, object_poses,
+                      th_index, xi0, charts, f_d, push_directions, finger_points, object_poses,
                       (p_od, R_od))

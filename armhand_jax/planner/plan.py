@@ -100,15 +100,16 @@ def cost_sigma(model: PlannerModel, params: PlannerParams, q: Array) -> Array:
 
 
 def planner_init(
-    model: PlannerModel, q0: Array, active: Array | None = None
+    model: PlannerModel, q0: Array, active: Array | None = None, rho: Array | None = None
 ) -> PlannerState:
-    """State at t = 0: q~_d = q0 and the given tasks in the stack (all by default)."""
+    """State at t = 0: q~_d = q0 and the given tasks in the stack (all by default) with smooth
+    gains ``rho`` (default: fully on; 0 fades the tasks in as (3.17) with tau = 0)."""
     q0 = jnp.asarray(q0)
     if q0.shape != np.shape(model.weights):
         raise InputError(
             f"q0 has shape {q0.shape}; the model's weights say q~ has {np.shape(model.weights)}"
         )
-    return PlannerState(q0, supervisor_init(len(model.tasks), active))
+    return PlannerState(q0, supervisor_init(len(model.tasks), active, rho))
 
 
 def planner_step(

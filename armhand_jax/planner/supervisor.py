@@ -88,12 +88,17 @@ def supervisor_params(
     return SupervisorParams(f(cost_high), f(cost_low), f(mu), f(reinsert_step), f(metric_min))
 
 
-def supervisor_init(m: int, active: Sequence[bool] | Array | None = None) -> SupervisorState:
-    """Initial state: the given tasks in the stack with rho = 1 (all if ``active`` is None)."""
+def supervisor_init(
+    m: int, active: Sequence[bool] | Array | None = None, rho: Array | float | None = None
+) -> SupervisorState:
+    """Initial state: the given tasks in the stack (all if ``active`` is None) with smooth gains
+    ``rho`` (default: equal to the membership, i.e. fully on). ``rho = 0`` with the tasks in the
+    stack is the reactivation of (3.17) at tau = 0: the tasks fade in from the start."""
     a = jnp.ones((m,)) if active is None else jnp.asarray(active, dtype=float)
     if a.shape != (m,):
         raise InputError(f"active has shape {a.shape}; expected ({m},), one flag per task")
-    return SupervisorState(a, a, jnp.zeros((m,)))
+    r = a if rho is None else jnp.broadcast_to(jnp.asarray(rho, dtype=float), (m,))
+    return SupervisorState(a, r, jnp.zeros((m,)))
 
 
 # ----- the hard switches (one place each, to be relaxed later) --------------------------------
