@@ -8,12 +8,12 @@ import numpy as np
 import pytest
 
 from armhand_jax.errors import InputError
+from armhand_jax.grasp import frictionless_residuals
 from armhand_jax.planner import (
     all_pairs,
     collision_cost,
     constraint_cost,
     force_residual_task,
-    frictionless_residuals,
     joint_limit_cost,
     manipulability,
     manipulability_index_sets,

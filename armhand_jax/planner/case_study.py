@@ -42,12 +42,12 @@ import jax.numpy as jnp
 import numpy as np
 
 from armhand_jax.errors import ConfigError
+from armhand_jax.grasp import frictionless_residuals
 from armhand_jax.planner.clik import object_pose_error, whole_system_weights
 from armhand_jax.planner.plan import MainTask, PlannerModel, PlannerParams
 from armhand_jax.planner.supervisor import supervisor_params
 from armhand_jax.planner.tasks import (
     collision_cost,
-    frictionless_residuals,
     joint_limit_cost,
     manipulability_index_sets,
     simplified_manipulability_task,

@@ -23,6 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from armhand_jax.errors import InputError
+from armhand_jax.grasp import frictionless_residuals
 from armhand_jax.spatial import safe_norm
 
 Array = jax.Array
@@ -53,21 +54,9 @@ def dead_zone(x: Array, threshold: Array | float) -> Array:
 
 
 # ----- unit frictionless equilibrium (3.35)-(3.37) ---------------------------------------------
-def frictionless_residuals(c: Array, n: Array) -> tuple[Array, Array]:
-    """Unit frictionless force and moment residuals ``(eps_f, eps_m)`` (3.35).
-
-    ``c``: (N, 3) contact points, ``n``: (N, 3) unit outward normals, object frame;
-    ``eps_f = |sum n_i|^2 / 2``, ``eps_m = |sum c_i x n_i|^2 / 2``.
-    """
-    if c.shape != n.shape or c.ndim != 2 or c.shape[1] != 3:
-        raise InputError(f"contact points {c.shape} and normals {n.shape} must both be (N, 3)")
-    f = jnp.sum(n, axis=0)
-    m = jnp.sum(jnp.cross(c, n), axis=0)
-    return 0.5 * f @ f, 0.5 * m @ m
-
-
 def force_residual_task(q_tilde: Array, contact_fn: Callable, xi_index: np.ndarray) -> Array:
-    """(1,) task ``sigma = eps_f(xi(q~))`` of (3.35); its Jacobian is (3.36)."""
+    """(1,) task ``sigma = eps_f(xi(q~))`` of (3.35) (:func:`armhand_jax.grasp.
+    frictionless_residuals`); its Jacobian is (3.36)."""
     c, n = contact_fn(contact_coordinates(q_tilde, xi_index))
     return frictionless_residuals(c, n)[0][None]
 
