@@ -11,7 +11,9 @@ A config has the sections
 ``sensors``    ``noise`` (bool) and the standard deviations of 4.2: ``joint_std`` (rad),
                ``force_std`` (N), ``object_pos_std`` (m), ``object_rot_std`` (rad);
 ``nominal``    the controller's model mismatch of 4.2 (see ``worlds.nominal_model``);
-``randomize``  per-world plant randomization: ``enabled`` and [low, high] scale factors;
+``randomize``  per-world plant randomization: ``enabled`` and [low, high] scale factors of
+               ``link_mass``, ``object_mass``, ``friction``, ``pad_stiffness``, ``pad_damping``,
+               ``joint_damping`` (applied by ``armhand_jax.sim.randomize``);
 ``controller`` ``name`` and ``params`` (free: a controller checks them against its own
                defaults, with :func:`check_keys`); the shortcut ``controller: pd_hold`` means
                ``{name: pd_hold, params: {}}``;
@@ -73,6 +75,8 @@ DEFAULTS: dict = {
         "object_mass": [1.0, 1.0],
         "friction": [1.0, 1.0],
         "pad_stiffness": [1.0, 1.0],
+        "pad_damping": [1.0, 1.0],
+        "joint_damping": [1.0, 1.0],
     },
     "controller": {"name": "pd_hold", "params": OPEN},
     "thesis_controller": OPEN,

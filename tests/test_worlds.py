@@ -499,3 +499,23 @@ def test_mjx_steps_the_planar_box_world_like_mujoco(box_world):
 @pytest.mark.slow
 def test_mjx_steps_the_wam_world_like_mujoco(wam_world):
     _mjx_matches_mujoco(wam_world)
+
+
+def test_elastic_environment_is_the_spring_of_4_10():
+    """h_e = -K_e (x_o - x_r) with K_e = diag{5 N/mm, 5 N/mm, 0} and x_r = [0, 60 mm, 0]: the
+    passive forces MuJoCo applies to the object's joints at a displaced pose."""
+    cfg = load_config("configs/ch4_environment.yaml")
+    w = worlds.build(cfg.world, cfg.sim)
+    m = w.mj_model
+    d = mujoco.MjData(m)
+    mujoco.mj_resetDataKeyframe(m, d, 0)
+    adr = m.jnt_qposadr[_jid(m, "object_x")]
+    dof = m.jnt_dofadr[_jid(m, "object_x")]
+    d.qpos[adr:adr + 3] = [0.013, -0.021, 0.2]
+    mujoco.mj_forward(m, d)
+    x_o = np.array([0.0 + 0.013, 0.15 - 0.021, 0.2])
+    h_e = -np.diag([5000.0, 5000.0, 0.0]) @ (x_o - np.array([0.0, 0.06, 0.0]))
+    assert np.allclose(d.qfrc_passive[dof:dof + 3], h_e, atol=1e-9)
+    # without the environment the object's joints carry no spring
+    w0 = worlds.build(load_config("configs/ch4_object_motion.yaml").world, cfg.sim)
+    assert np.all(w0.mj_model.jnt_stiffness[[_jid(m, "object_x"), _jid(m, "object_z")]] == 0)

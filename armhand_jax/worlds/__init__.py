@@ -29,12 +29,10 @@ from armhand_jax.worlds._schema import check_tree
 
 _REGISTRY: dict[str, Any] = {"planar": planar}
 
-try:  # the chapter 5 world
-    from armhand_jax.worlds import wam
+from armhand_jax.worlds import wam  # noqa: E402
+from armhand_jax.worlds.wam import human_force, human_wrench  # noqa: E402
 
-    _REGISTRY["wam"] = wam
-except ImportError:  # pragma: no cover - only while it is being written
-    pass
+_REGISTRY["wam"] = wam
 
 
 # The mismatch of 4.2 between the plant and the controller's nominal model (config ``nominal``).
@@ -45,7 +43,10 @@ DEFAULT_NOMINAL = {
     "object_mass": 0.95,
     "object_inertia": 0.95,
     # per link of each manipulator (planar: links 1..7 of arm/hand 1, the same for 8..14):
-    # "the third and seventh link lengths ... 95 % and 105 %"
+    # "the third and seventh link lengths ... 95 % and 105 %" -> links 3 and 10 (the first
+    # phalanx of fingers 1 and 3) and links 7 and 14 (the distal phalanx of fingers 2 and 4).
+    # Read here as nominal = factor x real, like the masses; the sentence can also be read
+    # as real = factor x nominal (nominal = real / 0.95), a 0.3 % difference.
     "link_length": [1.0, 1.0, 0.95, 1.0, 1.0, 1.0, 1.05],
 }
 
@@ -204,5 +205,5 @@ def nominal_model(world: World, mismatch_cfg: Mapping | None = None) -> mujoco.M
     return mujoco.MjModel.from_xml_string(mod.mjcf(world.object, p, _plain(world.sim), key))
 
 
-__all__ = ["World", "build", "default_params", "names", "nominal_model", "objects",
-           "resolve_params"]
+__all__ = ["DEFAULT_NOMINAL", "World", "build", "default_params", "human_force",
+           "human_wrench", "names", "nominal_model", "objects", "resolve_params"]

@@ -22,11 +22,22 @@ lie along the object surface (a straight fingertip, angle 0, cannot span the obj
 link lengths of Table 4.1). The pad is a small sphere whose apex is the contact point o_k.
 
 The object is planar: slide x, slide z, hinge y (positive angle right-handed about +y). Shapes:
-``box`` (the cardboard box of 3.2) and ``ellipse`` (4.2: m = 1 kg, semi-axes 70 and 28 mm), the
-latter an ellipsoid geom whose y = 0 section is the ellipse. Hand 1 holds the object's left
-part, hand 2 its right part; in each hand finger 1 (3) goes over the top and finger 2 (4) under
-the bottom. Collisions exist only between the pads and the object (explicit ``<pair>``s; every
-geom has contype = conaffinity = 0).
+``box`` (the cardboard box of 3.2; size and mass are not in the thesis) and ``ellipse`` (4.2:
+m = 1 kg, semi-axes 70 and 28 mm), the latter by default a convex prism whose 128 faces are
+tangent to the ellipse (MJX's sphere-ellipsoid contact is too inexact for stiff pad contacts;
+``ellipse.geom: ellipsoid`` keeps the primitive). Hand 1 holds the object's left part, hand 2
+its right part; in each hand finger 1 (3) goes over the top and finger 2 (4) under the bottom.
+Collisions exist only between the pads and the object (explicit ``<pair>``s, elliptic friction
+cone; every geom has contype = conaffinity = 0). The pad contacts are stiff (solref 2 ms) so
+that the pad spring is the compliance the thesis models; the initial pads sit at the few
+micrometres of soft-contact penetration their force needs.
+
+Initial grasp: the contact points are given as chart coordinates ξ per finger; the normal
+forces are the given internal forces plus the weighted least-norm correction that balances the
+object's weight without friction; the 14 joints come from damped least squares with MuJoCo C
+(per hand, several deterministic starts), with each pad's axis along the inward normal and its
+compression Δl = f/k. The keyframe ``grasp`` holds this state and the static motor torques
+g(q) - J_c^T f_c.
 
 The elastic environment of (4.10), h_e = -K_e (x_o - x_r), is realised exactly as linear
 springs on the object's three planar joints (joint ``stiffness`` with ``springref`` at the rest
