@@ -258,13 +258,14 @@ def grasp_matrix(r, n, contact: str = "hard_finger") -> Array:
 
 
 def characteristic_length(r: Array) -> Array:
-    """Default characteristic length of a grasp: max_i |r_i| (gradient-safe).
+    """Default characteristic length of a grasp: max_i |r_i| (gradient-safe; 1 if all r = 0).
 
     Used to divide moments so that force and moment components of a wrench are comparable
     (torque normalisation of the quality indices and closure margins), and as the length a
     of the soft-finger cone (2.69).
     """
-    return jnp.max(safe_norm(r, axis=-1))
+    L = jnp.max(safe_norm(r, axis=-1))
+    return jnp.where(L > 0, L, 1.0)  # all contacts at the origin: no scale, use 1
 
 
 def wrench_scaling(length: Array | float, dtype=None) -> Array:

@@ -317,6 +317,19 @@ def test_margin_gradients_are_finite_at_degenerate_grasps(case):
     assert np.all(np.isfinite(gr)) and np.all(np.isfinite(gn))
 
 
+@PROPS
+@given(hnp.arrays(np.float64, (4, 3), elements=st.floats(-1, 1)),
+       hnp.arrays(np.float64, (3,), elements=st.floats(-1, 1)).filter(
+           lambda v: np.linalg.norm(v) > 0.2).map(unit),
+       hnp.arrays(np.bool_, (4,)), st.booleans())
+def test_margin_gradients_are_finite_at_random_degenerate_grasps(r, v, flip, antipodal):
+    n = np.where(flip[:, None], -v, v)  # parallel normals
+    if antipodal:  # two antipodal pairs: normals sum to zero
+        n = np.stack([v, -v, n[2], -n[2]])
+    gr, gn = _THREE_JAC(jnp.asarray(r), jnp.asarray(n))
+    assert np.all(np.isfinite(gr)) and np.all(np.isfinite(gn))
+
+
 # --------------------------------------------------------------------------- bad input
 
 

@@ -430,37 +430,47 @@ def test_ferrari_canny_ball_lies_inside_the_wrench_hull_and_is_unit_invariant():
 # --------------------------------------------------------------------------- degenerate inputs
 
 
-_JACS = {}
+def _degenerate_losses(r, n):
+    G = g.grasp_matrix(r, n, "frictionless")
+    Gh = g.grasp_matrix(r, n, "hard_finger")
+    h = jnp.ones(4)
+    h_e, h_i = g.decompose_forces(G, h)
+    eps_f, eps_m = g.frictionless_residuals(r, n)
+    f = g.virtual_forces(r, n)
+    W = g.primitive_wrenches(r, n, 0.3, "soft_finger", nu=0.2)
+    return jnp.stack([
+        h_e.sum(), (h_i ** 2).sum(), eps_f + eps_m, g.grasp_cost(r, n), (f ** 2).sum(),
+        g.min_singular_value(Gh), g.isotropy(Gh), g.min_singular_value(G),
+        W.sum(), jnp.sum(g.null_space_projector(Gh) ** 2),
+        g.friction_cone_margin(-n, n, 0.5).sum()])
 
 
-def _DEGENERATE_JAC(fn):
-    # one compilation shared by both degenerate cases (same shapes)
-    if "jac" not in _JACS:
-        _JACS["jac"] = jax.jit(jax.jacrev(fn, argnums=(0, 1)))
-    return _JACS["jac"]
+# one compilation shared by all degenerate cases (same shapes)
+_DEGENERATE_JAC = jax.jit(jax.jacrev(_degenerate_losses, argnums=(0, 1)))
 
 
 @pytest.mark.parametrize("case", [0, 1], ids=["normals_sum_to_zero", "parallel_normals"])
 def test_gradients_are_finite_at_degenerate_grasps(case):
     r, n = (jnp.asarray(x) for x in degenerate_grasps()[case])
-
-    def losses(r, n):
-        G = g.grasp_matrix(r, n, "frictionless")
-        Gh = g.grasp_matrix(r, n, "hard_finger")
-        h = jnp.ones(4)
-        h_e, h_i = g.decompose_forces(G, h)
-        eps_f, eps_m = g.frictionless_residuals(r, n)
-        f = g.virtual_forces(r, n)
-        W = g.primitive_wrenches(r, n, 0.3, "soft_finger", nu=0.2)
-        return jnp.stack([
-            h_e.sum(), (h_i ** 2).sum(), eps_f + eps_m, g.grasp_cost(r, n), (f ** 2).sum(),
-            g.min_singular_value(Gh), g.isotropy(Gh), g.min_singular_value(G[:, :4]),
-            W.sum(), jnp.sum(g.null_space_projector(Gh) ** 2),
-            g.friction_cone_margin(-n, n, 0.5).sum()])
-
-    Jr, Jn = _DEGENERATE_JAC(losses)(r, n)
+    Jr, Jn = _DEGENERATE_JAC(r, n)
     assert np.all(np.isfinite(Jr)) and np.all(np.isfinite(Jn))
-    assert np.all(np.isfinite(jax.jit(losses)(r, n)))
+    assert np.all(np.isfinite(jax.jit(_degenerate_losses)(r, n)))
+
+
+unit_vectors = hnp.arrays(np.float64, (3,), elements=st.floats(-1, 1)).filter(
+    lambda v: np.linalg.norm(v) > 0.2).map(unit)
+
+
+@PROPS
+@given(hnp.arrays(np.float64, (4, 3), elements=st.floats(-1, 1)), unit_vectors,
+       hnp.arrays(np.bool_, (4,)), st.booleans())
+def test_gradients_are_finite_at_random_degenerate_grasps(r, v, flip, antipodal):
+    # parallel normals (+-v, random signs), or two antipodal pairs (normals summing to zero)
+    n = np.where(flip[:, None], -v, v)
+    if antipodal:
+        n = np.stack([v, -v, n[2], -n[2]])
+    Jr, Jn = _DEGENERATE_JAC(jnp.asarray(r), jnp.asarray(n))
+    assert np.all(np.isfinite(Jr)) and np.all(np.isfinite(Jn))
 
 
 # --------------------------------------------------------------------------- bad input
