@@ -33,6 +33,12 @@ means the grasp resists every wrench of L1 norm up to the resolution.
 Under bilateral constraints F (2.77), wrenches are reduced to the d = 6 - n_rho coordinates
 A_F w of (2.84), in an orthonormal basis of the moment-normalised metric
 (:func:`armhand_jax.grasp.wrench_space`).
+
+Friction cones are linearised with k-edge pyramids oriented by the tangents of
+:func:`armhand_jax.grasp.contact_frame` (continuous except at normals +-e_y), so frictional
+margins are piecewise smooth in n with that orientation; the exact-cone verdict can only be
+more favourable. Accuracy of the margin against HiGHS: about 1e-13 in float64, 2e-6 in
+float32. The host functions cannot be traced; use the ``*_margin`` functions under jit.
 """
 
 from __future__ import annotations
