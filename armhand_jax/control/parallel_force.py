@@ -248,6 +248,7 @@ def parallel_force(
     period: float | None = None,
     gravity_compensation: bool = True,
     planner_active=None,
+    planner_rho=None,
 ):
     """Chapter 3 controller: planner (3.20) + parallel force/pose law (3.21) for the fingers,
     joint PD for the arms; returns ``(controller, params)``.
@@ -272,6 +273,7 @@ def parallel_force(
       K_P, K_D: scalars or (6,); k_F, k_I: scalars or (N,); arm_kp, arm_kd: scalars or (n_arm,).
       period: control period (default: the model timestep); the planner's sample time T.
       planner_active: initial stack membership (default: all tasks in).
+      planner_rho: initial smooth gains (default: equal to the membership; 0 fades the tasks in).
     """
     from armhand_jax.control.base import Command, Controller, log_positive, raw_log_positive
     from armhand_jax.planner import planner_init, planner_step
@@ -312,7 +314,7 @@ def parallel_force(
 
     def init(params: ParallelForceParams, obs) -> ParallelForceState:
         q_tilde = jnp.concatenate([obs.q, jnp.asarray(eta0, dtype=obs.q.dtype)])
-        ps = planner_init(planner_model, q_tilde, planner_active)
+        ps = planner_init(planner_model, q_tilde, planner_active, planner_rho)
         return ParallelForceState(ps, jnp.zeros((N,), obs.q.dtype), jnp.zeros((), jnp.int32))
 
     def step(params: ParallelForceParams, state: ParallelForceState, obs, t):
@@ -365,3 +367,44 @@ def parallel_force(
         return new, Command(tau=tau, ctrl=jnp.zeros((nu,), tau.dtype)), info
 
     return Controller(init=init, step=step, period=dt, name="parallel_force"), params
+
+
+# ----- registry: the 3.2 case study on the planar world ----------------------------------------
+_CASE_STUDY_KEYS = ("f_d", "K_P", "K_D", "k_F", "k_I", "arm_kp", "arm_kd", "period",
+                    "gravity_compensation", "rho0", "planner")
+
+
+def from_world(system, world, cfg=None):
+    """``(controller, params)`` of the 3.2 case study for a planar box world (the registry's
+    ``parallel_force`` factory).
+
+    ``cfg`` keys: ``f_d`` (default 2, 2, 0.2, 0.2 N), ``K_P``, ``K_D``, ``k_F``, ``k_I``,
+    ``arm_kp``, ``arm_kd``, ``period``, ``gravity_compensation`` (see :func:`parallel_force`),
+    ``rho0`` (initial smooth gains; 0 fades the tasks in, the default 1 starts them on) and
+    ``planner``: keyword arguments of :func:`armhand_jax.planner.case_study.ch3_problem`
+    (K_o, k_t, xi_d, w_d, q_limit, delta, k_jl, d_s, k_ca, cost_high, cost_low, mu, k_grad, ...).
+    """
+    from armhand_jax.control import check_options
+    from armhand_jax.planner.case_study import ch3_problem
+
+    cfg = dict(cfg or {})
+    check_options(cfg, list(_CASE_STUDY_KEYS), "controller.parallel_force")
+    if world is None:
+        raise InputError("parallel_force needs the planar box world (its contacts and charts)")
+    f_d = cfg.pop("f_d", (2.0, 2.0, 0.2, 0.2))
+    rho0 = cfg.pop("rho0", None)
+    prob = ch3_problem(system, world.meta, world.q0, f_d=f_d, **dict(cfg.pop("planner", {})))
+    if "period" not in cfg:
+        cfg["period"] = float(world.mj_model.opt.timestep)
+    cfg.setdefault("k_F", (12.5, 12.5, 1.25, 1.25))
+    return parallel_force(system, prob.model, prob.params, prob.eta0, prob.push_directions,
+                          prob.f_d, planner_rho=rho0, **cfg)
+
+
+try:  # join the controller registry when the control package provides it
+    from armhand_jax.control import register as _register
+
+    _register("parallel_force", lambda system, world, cfg: from_world(system, world, cfg),
+              replace=True)
+except ImportError:  # pragma: no cover - control/__init__ absent
+    pass

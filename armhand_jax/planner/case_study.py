@@ -121,6 +121,7 @@ def ch3_problem(
     task_damping: float = 1e-6,
     arm_weight: float = 4.0,
     passive_weight: float = 1.0,
+    slide_weight: float | None = None,
     pad_model: str = "sphere",
     sliding: Sequence[int] = (2, 3),
     printed_joint_cost: bool = False,
@@ -287,6 +288,8 @@ def ch3_problem(
     )
     weights = whole_system_weights(system, n_eta, arm_weight)
     weights[n:] = passive_weight
+    if slide_weight is not None:  # the sliding coordinates xi_3, xi_4 (m) apart from theta (rad)
+        weights[xi_index[xi_index >= 0]] = slide_weight
     model = PlannerModel(main=main, tasks=tasks, costs=costs, weights=weights)
 
     def push_directions(q_tilde):
