@@ -229,6 +229,20 @@ def internal_forces(
     return f_o * (grasp.null_space_projector(G, weights, damping) @ n_in)
 
 
+def contact_weights(normals: Array, tangential_weight: Array | float) -> Array:
+    """(3N, 3N) weights W = blockdiag(n_j n_j^T + w_t (I - n_j n_j^T)) of the weighted
+    pseudo-inverse G_W^dagger (2.70), "chosen according to the contact model": w_t > 1 makes
+    tangential contact forces expensive, so the external forces (4.1) lean on the normal
+    components, the only ones the direct force law (4.6) tracks (w_t = 1: W = I, (4.1) as
+    printed). normals: (N, 3) unit normals."""
+    N = _shape(normals)[0]
+    eye = jnp.eye(3, dtype=normals.dtype)
+    nn = jnp.einsum("ni,nj->nij", normals, normals)
+    blocks = nn + tangential_weight * (eye - nn)
+    return jnp.einsum("ab,aij->aibj", jnp.eye(N, dtype=normals.dtype), blocks).reshape(3 * N,
+                                                                                        3 * N)
+
+
 def desired_contact_forces(
     obj: ObjectTerms,
     target: ObjectTarget,
@@ -520,6 +534,7 @@ def control_law(
     grasp_damping: float = grasp.DEFAULT_DAMPING,
     length_unit: float = 1.0,
     null_acc: Array | None = None,
+    tangential_weight: float = 1.0,
 ) -> tuple[Array, dict[str, Array]]:
     """Joint torques (n,) of the chapter 4 controller, (4.1)-(4.7), and its intermediate values.
 
@@ -534,14 +549,18 @@ def control_law(
     virtual force, 1/m) to that unit, so p_fc = length_unit k_fc P_n (f_cd - f_c) in metres
     (1e-3 reads the thesis's gains with millimetres, see :func:`object_impedance`).
     ``null_acc`` (n,): optional internal-motion acceleration of :func:`direct_force_acceleration`.
+    ``tangential_weight`` (static): w_t of :func:`contact_weights` for the weighted
+    pseudo-inverse of G (1: the plain pseudo-inverse of (4.1)).
 
     Returns (tau, info) with info: h_delta (6,), wrench (6,), f_cEd, f_cId, f_cd (3N,), p_fc,
     p_fnabla (N d,), y (n,).
     """
     N = _shape(contacts.r)[0]
     K_v, K_p, K_o = impedance_matrices(gains, planar)
+    W = None if tangential_weight == 1.0 else contact_weights(contacts.normals,
+                                                              tangential_weight)
     obj_level = desired_contact_forces(obj, target, contacts.r, contacts.normals, K_v, K_p, K_o,
-                                       gains.f_o, damping=grasp_damping)
+                                       gains.f_o, weights=W, damping=grasp_damping)
     f_cd = obj_level["f_cEd"] + obj_level["f_cId"]
 
     dims = PLANAR_POINT if planar else np.arange(3)
@@ -759,6 +778,7 @@ def object_impedance(
     projection_iterations: int = 3,
     length_unit: float = 1e-3,
     null_stiffness: float = 0.0,
+    tangential_weight: float = 1.0,
 ):
     """The chapter 4 controller (4.1)-(4.7) as a :class:`~armhand_jax.control.base.Controller`;
     returns ``(controller, params)``.
@@ -794,6 +814,8 @@ def object_impedance(
         y += N(J_p) (-K_qp (q - q_ref)) with q_ref the joints at init. Not in the thesis (0,
         the default, is (4.7) as printed): with only the damping K_q0 the internal motions
         integrate every unmodelled torque (friction, the 90 % link masses) into a drift.
+      tangential_weight: w_t of :func:`contact_weights`: the weighted pseudo-inverse (2.70) of
+        G in (4.1) and 4.2.1 (1, the default: the plain pseudo-inverse as printed).
 
     Returns:
       ``(controller, params)``; ``params`` is a :class:`Gains` of raw log-gains
@@ -829,6 +851,10 @@ def object_impedance(
     if dt <= 0:
         raise InputError(f"object_impedance: period must be positive, got {period}")
     null_stiffness = float(null_stiffness)
+    tangential_weight = float(tangential_weight)
+    if not tangential_weight > 0:
+        raise InputError(f"object_impedance: tangential_weight must be > 0, got "
+                         f"{tangential_weight}")
     if not null_stiffness >= 0:
         raise InputError(f"object_impedance: null_stiffness must be >= 0, got {null_stiffness}")
     start = None if object_start is None else np.asarray(object_start, dtype=float)
@@ -896,7 +922,8 @@ def object_impedance(
         null_acc = None if null_stiffness == 0 else -null_stiffness * (obs.q - state.q_ref)
         tau, info = control_law(g, obj, target, ContactTerms(r, normals, f_c, f_nabla), fingers,
                                 planar=planar, damping=damping, grasp_damping=grasp_damping,
-                                length_unit=length_unit, null_acc=null_acc)
+                                length_unit=length_unit, null_acc=null_acc,
+                                tangential_weight=tangential_weight)
         f_nd = -jnp.sum(info["f_cd"].reshape(N, 3) * normals, axis=1)
         eta, eps = orientation_error(obj.R_o, target.R_od)
         info = dict(info, grasp_cost=U, f_nabla=f_nabla, xi=xi, contact_points=r + obj.p_o,
