@@ -738,3 +738,26 @@ def test_registry_rejects_an_unknown_option_and_names_the_valid_ones(planar_ctrl
         control.make("object_impedance", w.system, w, {"K_pff": 800.0})
     with pytest.raises(ConfigError, match="ellipse"):
         oi.chart_from_config({"shape": "box", "half_size": [0.07, 0.025]})
+
+
+def test_contact_weights_make_the_external_forces_lean_on_the_normals():
+    rng = np.random.default_rng(12)
+    # 7 contacts: enough for frictionless contacts to produce any wrench (rank 6)
+    xi = np.stack([rng.uniform(-1.2, 1.2, 7), rng.uniform(-3, 3, 7)], axis=1)
+    r = jax.vmap(CHARTS["ellipsoid"].point)(jnp.array(xi))
+    n = jax.vmap(CHARTS["ellipsoid"].normal)(jnp.array(xi))
+    G = grasp.grasp_matrix(r, n, "hard_finger")
+    w = jnp.array(rng.normal(size=6))
+    plain = grasp.external_forces(G, w, None, 0.0)
+    same = grasp.external_forces(G, w, oi.contact_weights(n, 1.0), 0.0)
+    np.testing.assert_allclose(same, plain, atol=1e-12)
+    # heavy tangential weights: the frictionless solution, forces along the normals only
+    heavy = np.asarray(grasp.external_forces(G, w, oi.contact_weights(n, 1e6), 0.0))
+    np.testing.assert_allclose(np.asarray(G) @ heavy, w, atol=1e-9)
+    f = heavy.reshape(7, 3)
+    tang = f - np.sum(f * np.asarray(n), 1, keepdims=True) * np.asarray(n)
+    assert np.abs(tang).max() < 1e-3 * np.abs(f).max()
+    Gn = -np.stack([np.concatenate([ni, np.cross(ri, ni)]) for ri, ni in
+                    zip(np.asarray(r), np.asarray(n), strict=True)], 1)  # (6, 7) frictionless
+    lam = np.linalg.lstsq(Gn, np.asarray(w), rcond=None)[0]  # compressive magnitudes
+    np.testing.assert_allclose(f, -lam[:, None] * np.asarray(n), atol=1e-3 * np.abs(f).max())
