@@ -743,7 +743,7 @@ def test_registry_rejects_an_unknown_option_and_names_the_valid_ones(planar_ctrl
 def test_contact_weights_make_the_external_forces_lean_on_the_normals():
     rng = np.random.default_rng(12)
     # 7 contacts: enough for frictionless contacts to produce any wrench (rank 6)
-    xi = np.stack([rng.uniform(-1.2, 1.2, 7), rng.uniform(-3, 3, 7)], axis=1)
+    xi = np.stack([[0.7, -0.7, 0.7, -0.7, 0.0, 0.3, -0.3], np.arange(7) * 0.9], axis=1)
     r = jax.vmap(CHARTS["ellipsoid"].point)(jnp.array(xi))
     n = jax.vmap(CHARTS["ellipsoid"].normal)(jnp.array(xi))
     G = grasp.grasp_matrix(r, n, "hard_finger")
