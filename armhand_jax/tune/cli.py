@@ -1,0 +1,252 @@
+"""``armhand tune`` and ``armhand validate``.
+
+    armhand tune CONFIG [--worlds N] [--iterations K] [--duration S] [--start-scale F]
+                        [--out DIR] [--resume] [--set key=value ...] [--x64] [--no-progress]
+    armhand validate CONFIG --params FILE [--worlds N] [--duration S] [--engine both|mjx|mujoco]
+                        [--out DIR] [--set key=value ...] [--x64]
+
+``tune`` optimises the controller gains named by the config's ``tune`` section (see
+:mod:`armhand_jax.tune.task`) by gradient through batched MJX rollouts (adam, clipping,
+diverged worlds masked), checkpointing every ``tune.checkpoint_every`` iterations; ``--resume``
+continues an interrupted run to the same result. It writes ``params.json`` (initial and tuned
+controller params), ``tune.json`` (loss history, gradient norms, diverged counts, wall time)
+and ``loss.png``.
+
+``validate`` re-runs the initial and the tuned params of a ``params.json`` on held-out
+randomized worlds (seed ``tune.seed + 1000``) in batched MJX and in single-world CPU MuJoCo, and
+writes ``validate.json`` with the two side by side and ``validate.png``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+import numpy as np
+
+from armhand_jax.errors import ArmhandError
+
+
+def _common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("config", help="YAML config (configs/*.yaml)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a config value, e.g. --set tune.worlds=16 (repeatable)")
+    p.add_argument("--worlds", type=int, default=None, help="number of worlds")
+    p.add_argument("--duration", type=float, default=None, help="rollout length, s")
+    p.add_argument("--out", default=None, help="output folder")
+    p.add_argument("--x64", action="store_true", help="float64 throughout")
+
+
+def _load(args):
+    from armhand_jax.config import load_config
+
+    over = list(args.overrides)
+    if args.worlds is not None:
+        over.append(f"tune.worlds={args.worlds}")
+        over.append(f"tune.validate_worlds={args.worlds}")
+    if args.duration is not None:
+        over.append(f"tune.duration={args.duration}")
+    if getattr(args, "iterations", None) is not None:
+        over.append(f"tune.iterations={args.iterations}")
+    if getattr(args, "start_scale", None) is not None:
+        over.append(f"tune.start_scale={args.start_scale}")
+    return load_config(args.config, over)
+
+
+def tune_main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="armhand tune", description=__doc__.split("\n\n")[2])
+    _common(p)
+    p.add_argument("--iterations", type=int, default=None)
+    p.add_argument("--start-scale", type=float, default=None,
+                   help="detuned start: every tuned gain times this factor")
+    p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pkl")
+    p.add_argument("--no-progress", action="store_true")
+    args = p.parse_args(argv)
+    try:
+        return _tune(args)
+    except ArmhandError as e:
+        print(f"armhand tune: error: {e}", file=sys.stderr)
+        return 2
+
+
+def _tune(args) -> int:
+    import jax
+
+    if args.x64:
+        jax.config.update("jax_enable_x64", True)
+    from armhand_jax.tune import default_optimizer, run
+    from armhand_jax.tune.task import build, params_to_json
+
+    cfg = _load(args)
+    out = args.out or os.path.join(str(cfg.output.dir), "tune")
+    os.makedirs(out, exist_ok=True)
+    t0 = time.perf_counter()
+    task = build(cfg)
+    s = task.settings
+    spec = {k: "identity" for k in task.start}
+    res = run(task.loss_fn(), task.start, spec, iterations=int(s["iterations"]),
+              seed=int(s["seed"]),
+              optimizer=default_optimizer(float(s["learning_rate"]), float(s["clip"])),
+              out_dir=out, checkpoint_every=int(s["checkpoint_every"]), resume=args.resume,
+              progress=not args.no_progress)
+    wall = time.perf_counter() - t0
+    with open(os.path.join(out, "params.json")) as f:
+        pj = json.load(f)
+    pj.update({"config": os.path.abspath(args.config), "overrides": list(args.overrides),
+               "controller": task.setup.controller.name, "tuned": list(task.names),
+               "representation": "the controller's own params (object_impedance: log gains)",
+               "params": params_to_json(res.params),
+               "params_initial": params_to_json(task.start), "settings": s})
+    with open(os.path.join(out, "params.json"), "w") as f:
+        json.dump(pj, f, indent=2)
+    with open(os.path.join(out, "tune.json")) as f:
+        tj = json.load(f)
+    hist = tj["history"]
+    tj.update({"device": str(jax.devices()[0]), "n_worlds": int(s["worlds"]),
+               "duration_s": float(s["duration"]), "total_wall_time_s": wall,
+               "finite_gradient_fraction": float(np.mean(
+                   [h["nonfinite_grad_entries"] == 0 for h in hist])) if hist else None,
+               "time_per_iteration_s": float(np.median([h["wall_time_s"] for h in hist[1:]]))
+               if len(hist) > 1 else None})
+    with open(os.path.join(out, "tune.json"), "w") as f:
+        json.dump(tj, f, indent=2)
+    if hist:
+        print(f"tuned {', '.join(task.names)} over {s['worlds']} worlds x {s['duration']} s: "
+              f"loss {hist[0]['loss']:.4g} -> {hist[-1]['loss']:.4g} in {len(hist)} iterations "
+              f"({wall:.1f} s); wrote {out}/params.json, tune.json, loss.png")
+    return 0
+
+
+def validate_main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="armhand validate", description=__doc__.split("\n\n")[3])
+    _common(p)
+    p.add_argument("--params", required=True, help="params.json written by armhand tune")
+    p.add_argument("--engine", choices=("both", "mjx", "mujoco"), default="both")
+    args = p.parse_args(argv)
+    try:
+        return _validate(args)
+    except ArmhandError as e:
+        print(f"armhand validate: error: {e}", file=sys.stderr)
+        return 2
+
+
+def _metrics(losses, diverged, terms, log) -> dict:
+    info = log.info
+    ok = ~np.asarray(diverged)
+    out = {"loss_mean": float(np.mean(np.asarray(losses)[ok])) if ok.any() else float("nan"),
+           "loss_per_world": np.asarray(losses).tolist(), "n_diverged": int((~ok).sum())}
+    for k, v in terms.items():
+        out[f"term_{k}"] = float(np.mean(np.asarray(v)[ok])) if ok.any() else float("nan")
+    if "object_position_error" in info:
+        e = np.linalg.norm(np.asarray(info["object_position_error"]), axis=-1)
+        out["object_position_error_max_m"] = float(e.max())
+        out["object_position_error_rms_m"] = float(np.sqrt(np.mean(e ** 2)))
+    if "normal_force_error" in info:
+        e = np.abs(np.asarray(info["normal_force_error"]))
+        k = max(1, e.shape[1] // 10)
+        out["normal_force_error_final_N"] = float(e[:, -k:].mean(axis=1).max())
+    if "grasp_cost" in info:
+        U = np.asarray(info["grasp_cost"])
+        out["grasp_cost_initial"] = float(U[:, 0].mean())
+        out["grasp_cost_final"] = float(U[:, -1].mean())
+    return out
+
+
+def _validate(args) -> int:
+    import jax
+    import jax.numpy as jnp
+
+    if args.x64:
+        jax.config.update("jax_enable_x64", True)
+    from armhand_jax.sim import randomize as rnd
+    from armhand_jax.sim.validate import run_mujoco
+    from armhand_jax.tune.task import build, params_from_json, per_world_loss
+
+    with open(args.params) as f:
+        pj = json.load(f)
+    cfg = _load(args)
+    out = args.out or os.path.join(os.path.dirname(os.path.abspath(args.params)), "validate")
+    os.makedirs(out, exist_ok=True)
+    task = build(cfg)
+    s = task.settings
+    W, seed = int(s["validate_worlds"]), int(s["seed"]) + 1000
+    key = jax.random.PRNGKey(seed)
+    keys = jax.random.split(key, W)
+    sets = {"initial": params_from_json(pj["params_initial"]),
+            "tuned": params_from_json(pj["params"])}
+    unknown = [k for k in sets["tuned"] if k not in task.names]
+    if unknown:
+        raise ArmhandError(f"{args.params} tunes {unknown}, which the config's tune.params "
+                           f"does not name ({list(task.names)})")
+    report = {"config": os.path.abspath(args.config), "params": os.path.abspath(args.params),
+              "worlds": W, "seed": seed, "duration_s": float(s["duration"]), "engines": {}}
+    if args.engine in ("both", "mjx"):
+        run = jax.jit(task.rollout_fn(W, seed))
+        res = {}
+        for label, sub in sets.items():
+            losses, div, terms, log = run(task.full_params(sub), key)
+            res[label] = _metrics(losses, div, terms, jax.tree.map(np.asarray, log))
+        report["engines"]["mjx"] = res
+    if args.engine in ("both", "mujoco"):
+        st = task.setup
+        models, axes = st.models(W, seed)
+        n_logs = task.n_logs()
+        q0, qv0 = np.asarray(st.world.qpos0), np.asarray(st.world.qvel0)
+        res = {}
+        for label, sub in sets.items():
+            params = task.full_params(sub)
+            logs, divs = [], []
+            for w in range(W):
+                mj = st.plant.mj_model if axes is None else rnd.to_mujoco(
+                    st.plant.mj_model, models, axes, w)
+                r = run_mujoco(task.engine, params, mj, q0, qv0, keys[w], n_logs)
+                logs.append(r.log)
+                divs.append(r.diverged)
+            log = jax.tree.map(lambda *x: np.stack(x), *logs)
+            lw = [per_world_loss(jax.tree.map(lambda x, i=i: jnp.asarray(x[i]), log),
+                                 s["loss"]) for i in range(W)]
+            losses = np.array([float(x[0]) for x in lw])
+            terms = {k: np.array([float(x[1][k]) for x in lw]) for k in lw[0][1]}
+            res[label] = _metrics(losses, np.array(divs), terms, log)
+        report["engines"]["mujoco"] = res
+    for res in report["engines"].values():
+        res["tuned_beats_initial"] = bool(res["tuned"]["loss_mean"] < res["initial"]["loss_mean"])
+    with open(os.path.join(out, "validate.json"), "w") as f:
+        json.dump(report, f, indent=2)
+    _plot(report, os.path.join(out, "validate.png"))
+    for eng, res in report["engines"].items():
+        print(f"{eng:>7}: loss initial {res['initial']['loss_mean']:.4g}, tuned "
+              f"{res['tuned']['loss_mean']:.4g} on {W} held-out worlds "
+              f"({'better' if res['tuned_beats_initial'] else 'NOT better'})")
+    print(f"wrote {out}/validate.json and validate.png")
+    return 0
+
+
+def _plot(report, path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    engines = list(report["engines"])
+    fig, ax = plt.subplots(figsize=(5, 3.2))
+    x = np.arange(len(engines))
+    for j, label in enumerate(("initial", "tuned")):
+        vals = [report["engines"][e][label]["loss_mean"] for e in engines]
+        ax.bar(x + 0.38 * (j - 0.5), vals, width=0.38, label=f"{label} gains")
+    ax.set_xticks(x, engines)
+    ax.set_yscale("log")
+    ax.set_ylabel("loss on held-out worlds")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+main = tune_main
+
+if __name__ == "__main__":
+    sys.exit(tune_main())

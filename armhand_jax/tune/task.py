@@ -1,0 +1,256 @@
+"""A tuning problem from a config: which gains, over which worlds, for which loss.
+
+The ``tune`` section of a config (all keys optional; defaults in :data:`TUNE_DEFAULTS`)::
+
+    tune:
+      params: [K_d, K_pf, k_fc, k_fnabla, K_v, K_p, K_o]   # controller params to tune
+      start_scale: 1.0        # detune the start: every tuned gain times this factor
+      worlds: 8               # randomized training worlds (plant randomization of `randomize`)
+      duration: 0.5           # s of closed loop per rollout
+      iterations: 50
+      learning_rate: 0.05     # adam on the controller's unconstrained params (log gains)
+      clip: 1.0               # global-norm gradient clipping
+      checkpoint_every: 5
+      seed: 0                 # training worlds and noise; held-out validation uses seed + 1000
+      validate_worlds: 4
+      loss:                   # per-world loss = sum of weight * term (each term is 1 at its scale)
+        position: {weight: 1.0, scale: 1.0e-3}    # mean |p_od - p_o|^2 / scale^2   (m)
+        orientation: {weight: 1.0, scale: 1.0e-2} # mean angle^2 / scale^2         (rad)
+        force: {weight: 1.0, scale: 0.1}          # mean normal-force error^2 / scale^2  (N)
+        grasp_cost: {weight: 1.0}                 # U(final) / U(initial), (4.8)
+        effort: {weight: 1.0e-3, scale: 1.0}      # mean |tau|^2 / scale^2          (N m)
+
+The terms are read from the controller's ``info`` in the rollout log
+(``object_position_error``, ``object_orientation_error``, ``normal_force_error``,
+``grasp_cost``) and the log's ``tau``; a term whose info is absent is skipped, and a weight of 0
+switches a term off. The loss of a batch is the mean over the worlds that did not diverge
+(double-``where``), so a diverged world reaches neither the loss nor its gradient; the number
+of diverged worlds is reported.
+
+The controller's params are its own unconstrained representation (for ``object_impedance``,
+the logs of the gains), so the optimiser works on them directly (transform ``identity``);
+``start_scale`` adds ``log(start_scale)`` to each tuned leaf (log-gain controllers).
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import math
+from collections.abc import Mapping
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from armhand_jax.errors import ConfigError, closest_first
+
+LOSS_TERMS = ("position", "orientation", "force", "grasp_cost", "effort")
+
+TUNE_DEFAULTS: dict = {
+    "params": None,
+    "start_scale": 1.0,
+    "worlds": 8,
+    "duration": 0.5,
+    "iterations": 50,
+    "learning_rate": 0.05,
+    "clip": 1.0,
+    "checkpoint_every": 5,
+    "seed": 0,
+    "validate_worlds": 4,
+    "loss": {
+        "position": {"weight": 1.0, "scale": 1e-3},
+        "orientation": {"weight": 1.0, "scale": 1e-2},
+        "force": {"weight": 1.0, "scale": 0.1},
+        "grasp_cost": {"weight": 1.0},
+        "effort": {"weight": 1e-3, "scale": 1.0},
+    },
+}
+
+
+def tune_settings(cfg) -> dict:
+    """The ``tune`` section merged over :data:`TUNE_DEFAULTS`, checked key by key."""
+    raw = cfg.get("tune") if isinstance(cfg, Mapping) else None
+    raw = {} if raw is None else _plain(raw)
+    out = copy.deepcopy(TUNE_DEFAULTS)
+    for k, v in raw.items():
+        if k not in TUNE_DEFAULTS:
+            opts = ", ".join(repr(o) for o in closest_first(str(k), TUNE_DEFAULTS))
+            raise ConfigError(f"tune.{k}: unknown key; valid keys: {opts}")
+        if k == "loss":
+            if not isinstance(v, Mapping):
+                raise ConfigError(f"tune.loss: expected a mapping of terms, got {v!r}")
+            for term, spec in v.items():
+                if term not in LOSS_TERMS:
+                    opts = ", ".join(repr(o) for o in closest_first(str(term), LOSS_TERMS))
+                    raise ConfigError(f"tune.loss.{term}: unknown term; valid terms: {opts}")
+                if not isinstance(spec, Mapping):
+                    raise ConfigError(f"tune.loss.{term}: expected {{weight, scale}}, got {spec!r}")
+                for kk, vv in spec.items():
+                    if kk not in ("weight", "scale"):
+                        raise ConfigError(f"tune.loss.{term}.{kk}: unknown key; valid keys: "
+                                          "'weight', 'scale'")
+                    if isinstance(vv, bool) or not isinstance(vv, int | float) or vv < 0 or (
+                            kk == "scale" and vv == 0):
+                        raise ConfigError(f"tune.loss.{term}.{kk}: expected a "
+                                          f"{'positive' if kk == 'scale' else 'non-negative'} "
+                                          f"number, got {vv!r}")
+                out["loss"][term].update({kk: float(vv) for kk, vv in spec.items()})
+        else:
+            out[k] = v
+    for k in ("worlds", "iterations", "checkpoint_every", "validate_worlds"):
+        if isinstance(out[k], bool) or not isinstance(out[k], int) or out[k] < (0 if k ==
+                                                                                  "iterations"
+                                                                                  else 1):
+            raise ConfigError(f"tune.{k}: expected a positive integer, got {out[k]!r}")
+    for k in ("duration", "learning_rate", "clip", "start_scale"):
+        if isinstance(out[k], bool) or not isinstance(out[k], int | float) or not out[k] > 0:
+            raise ConfigError(f"tune.{k}: expected a positive number, got {out[k]!r}")
+    return out
+
+
+def _plain(x):
+    if isinstance(x, Mapping):
+        return {k: _plain(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [_plain(v) for v in x]
+    return x
+
+
+def _fields(params) -> tuple[str, ...]:
+    if hasattr(params, "_fields"):
+        return tuple(params._fields)
+    if isinstance(params, Mapping):
+        return tuple(params)
+    raise ConfigError("tuning needs controller params that are a NamedTuple or a dict")
+
+
+def _get_field(params, name):
+    return getattr(params, name) if hasattr(params, "_fields") else params[name]
+
+
+def _replace(params, sub: Mapping):
+    if hasattr(params, "_replace"):
+        return params._replace(**sub)
+    out = dict(params)
+    out.update(sub)
+    return out
+
+
+def per_world_loss(log, loss_cfg: Mapping) -> tuple[jax.Array, dict]:
+    """Loss of one world from its :class:`~armhand_jax.sim.rollout.Log` (records first).
+
+    Returns (loss, terms) with each term already divided by its scale (see module doc)."""
+    info = log.info
+    terms = {}
+    lc = loss_cfg
+
+    def w(name):
+        return float(lc[name]["weight"])
+
+    if w("position") and "object_position_error" in info:
+        e = info["object_position_error"]
+        terms["position"] = jnp.mean(jnp.sum(e * e, axis=-1)) / lc["position"]["scale"] ** 2
+    if w("orientation") and "object_orientation_error" in info:
+        e = info["object_orientation_error"]
+        terms["orientation"] = jnp.mean(e * e) / lc["orientation"]["scale"] ** 2
+    if w("force") and "normal_force_error" in info:
+        e = info["normal_force_error"]
+        terms["force"] = jnp.mean(e * e) / lc["force"]["scale"] ** 2
+    if w("grasp_cost") and "grasp_cost" in info:
+        U = info["grasp_cost"]
+        terms["grasp_cost"] = U[-1] / jnp.maximum(U[0], 1e-12)
+    if w("effort"):
+        terms["effort"] = jnp.mean(jnp.sum(log.tau * log.tau, axis=-1)) / lc["effort"][
+            "scale"] ** 2
+    total = sum(w(k) * v for k, v in terms.items())
+    return jnp.asarray(total), terms
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class TuneTask:
+    """A built tuning problem (see :func:`build`)."""
+
+    setup: Any                 # armhand_jax.sim.setup.Setup
+    settings: dict
+    names: tuple[str, ...]     # tuned fields of the controller params
+    params_full: Any           # the controller's default params (untuned fields come from here)
+    start: dict                # tuned fields at the start (start_scale applied)
+
+    @property
+    def engine(self):
+        return self.setup.engine
+
+    def full_params(self, sub: Mapping) -> Any:
+        """Controller params with the tuned fields replaced by ``sub``."""
+        return _replace(self.params_full, {k: jnp.asarray(v) for k, v in sub.items()})
+
+    def n_logs(self, duration: float | None = None) -> int:
+        return self.engine.n_logs_for(float(duration or self.settings["duration"]))
+
+    def rollout_fn(self, n_worlds: int, seed: int, duration: float | None = None):
+        """``(full_params, key) -> (per-world loss (W,), diverged (W,), terms, log)`` over
+        ``n_worlds`` plant worlds randomized with ``seed`` (noise keys split from ``key``)."""
+        st = self.setup
+        models, axes = st.models(n_worlds, seed)
+        q0 = jnp.asarray(st.world.qpos0)
+        qv0 = jnp.asarray(st.world.qvel0)
+        fn = self.engine.batched(self.n_logs(duration), model_axes=axes, jit=False)
+        lc = self.settings["loss"]
+
+        def run(params, key):
+            keys = jax.random.split(key, n_worlds)
+            carry, log = fn(params, models, q0, qv0, keys)
+            losses, terms = jax.vmap(lambda lg: per_world_loss(lg, lc))(log)
+            diverged = carry.diverged | jnp.any(log.diverged, axis=-1)
+            return losses, diverged, terms, log
+
+        return run
+
+    def loss_fn(self):
+        """``(tuned params dict, key) -> (loss, aux)`` for :func:`armhand_jax.tune.run`."""
+        from armhand_jax.sim import masked_mean
+
+        s = self.settings
+        run = self.rollout_fn(int(s["worlds"]), int(s["seed"]))
+
+        def loss(sub, key):
+            losses, diverged, terms, _ = run(self.full_params(sub), key)
+            aux = {"diverged": jnp.sum(diverged).astype(losses.dtype)}
+            for k, v in terms.items():
+                aux[f"term_{k}"] = masked_mean(v, diverged)
+            return masked_mean(losses, diverged), aux
+
+        return loss
+
+
+def build(cfg) -> TuneTask:
+    """The tuning problem of a loaded config (controller, worlds and loss from its sections)."""
+    from armhand_jax.sim.setup import from_config
+
+    settings = tune_settings(cfg)
+    st = from_config(cfg)
+    params = st.params
+    fields = _fields(params)
+    names = settings["params"]
+    if names is None:
+        names = [f for f in fields if jnp.issubdtype(jnp.asarray(_get_field(params, f)).dtype,
+                                                      jnp.inexact)]
+    for n in names:
+        if n not in fields:
+            opts = ", ".join(repr(o) for o in closest_first(str(n), fields))
+            raise ConfigError(f"tune.params: {n!r} is not a parameter of controller "
+                              f"{st.controller.name!r}; valid: {opts}")
+    shift = math.log(float(settings["start_scale"]))
+    start = {n: jnp.asarray(_get_field(params, n)) + shift for n in names}
+    return TuneTask(setup=st, settings=settings, names=tuple(names), params_full=params,
+                    start=start)
+
+
+def params_to_json(sub: Mapping) -> dict:
+    return {k: np.asarray(v).tolist() for k, v in sub.items()}
+
+
+def params_from_json(d: Mapping) -> dict:
+    return {k: jnp.asarray(np.asarray(v, dtype=float)) for k, v in d.items()}
