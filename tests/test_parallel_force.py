@@ -298,3 +298,38 @@ def test_controller_finger_torques_match_an_independent_mujoco_computation(held)
     # the force integral accumulates f_d - f_n over one period
     np.testing.assert_allclose(np.asarray(state.force_integral),
                                1e-3 * (held["f_d"] - np.asarray(f_n)), atol=1e-15)
+
+
+def test_precomputed_plan_is_played_back_as_the_planners_euler_integration(two_arm):
+    """plan_table mode: q_d(t) = q_d(k) + (t - k T) qdot_d(k) from the scanned planner, the
+    same samples the planner gives when stepped one by one."""
+    from armhand_jax.control.base import Obs
+    from armhand_jax.control.parallel_force import precompute_plan
+    from armhand_jax.planner import planner_init, planner_step
+
+    n = two_arm.n
+    rng = np.random.default_rng(2)
+    q0 = jnp.asarray(rng.uniform(-0.5, 0.5, n))
+    target = q0 + 0.1
+    model, pparams = _hold_model(n, target)
+    T = 0.002
+    table = precompute_plan(model, pparams, q0, T, 5)
+    st = planner_init(model, q0)
+    for k in range(5):
+        st, out = planner_step(model, pparams, st, k * T, T)
+        np.testing.assert_allclose(np.asarray(table.q[k]), np.asarray(out.q), atol=1e-14)
+    dirs = jnp.tile(jnp.array([0.0, 0.0, -1.0]), (two_arm.n_fingers, 1))
+    ctrl, params = parallel_force(two_arm, model, pparams, np.zeros(0), lambda q: dirs, 1.0,
+                                  period=0.0005, plan_table=table, plan_dt=T)
+    obs = Obs(q=q0, qd=jnp.zeros(n), object_pos=jnp.zeros(3),
+              object_quat=jnp.array([1.0, 0, 0, 0]), object_vel=jnp.zeros(6),
+              normal_force=jnp.ones(two_arm.n_fingers), wrist_wrench=jnp.zeros((2, 6)),
+              t=jnp.zeros(()))
+    step = jax.jit(ctrl.step)
+    state = ctrl.init(params, obs)
+    for t in [0.0, 0.0015, 0.0045]:
+        _, _, info = step(params, state, obs, jnp.asarray(t))
+        k = int(np.floor(t / T + 1e-9))
+        ref = table.q[k][:n] + (t - k * T) * table.qdot[k][:n]
+        np.testing.assert_allclose(np.asarray(info["q_d"]), np.asarray(ref), atol=1e-13)
+    assert float(jnp.abs(table.qdot[0]).max()) > 0.1

@@ -249,6 +249,8 @@ def parallel_force(
     gravity_compensation: bool = True,
     planner_active=None,
     planner_rho=None,
+    plan_table=None,
+    plan_dt: float | None = None,
 ):
     """Chapter 3 controller: planner (3.20) + parallel force/pose law (3.21) for the fingers,
     joint PD for the arms; returns ``(controller, params)``.
@@ -274,6 +276,11 @@ def parallel_force(
       period: control period (default: the model timestep); the planner's sample time T.
       planner_active: initial stack membership (default: all tasks in).
       planner_rho: initial smooth gains (default: equal to the membership; 0 fades the tasks in).
+      plan_table, plan_dt: optional precomputed plan (:func:`precompute_plan`, the stacked
+        :class:`~armhand_jax.planner.PlannerOutput` of a run with sample time ``plan_dt``). The
+        planner never reads the plant, so playing its output back is the same reference as
+        running it inside the loop, at a fraction of the cost per control period: q_d(t) =
+        q_d(k) + (t - k T) qdot_d(k), exactly the planner's Euler integration between samples.
     """
     from armhand_jax.control.base import Command, Controller, log_positive, raw_log_positive
     from armhand_jax.planner import planner_init, planner_step
@@ -321,11 +328,19 @@ def parallel_force(
         from armhand_jax.kinematics import forward_kinematics
 
         g = jax.tree_util.tree_map(log_positive, params.gains)
-        ps, out = planner_step(planner_model, params.planner, state.planner, t, dt)
-        q_d, qd_d = out.q[:n], out.qdot[:n]
+        if plan_table is None:
+            ps, out = planner_step(planner_model, params.planner, state.planner, t, dt)
+            q_tilde_d = out.q
+        else:
+            ps = state.planner
+            K = plan_table.q.shape[0]
+            k = jnp.clip(jnp.floor(t / plan_dt + 1e-9).astype(jnp.int32), 0, K - 1)
+            out = jax.tree_util.tree_map(lambda x: x[k], plan_table)
+            q_tilde_d = out.q + (t - k * plan_dt) * out.qdot
+        q_d, qd_d = q_tilde_d[:n], out.qdot[:n]
         kin = forward_kinematics(system, obs.q)
         kin_d = forward_kinematics(system, q_d)
-        dirs = push_directions(out.q)
+        dirs = push_directions(q_tilde_d)
         tau = jnp.zeros((n,), obs.q.dtype)
         tau = tau.at[arm_index].set(
             joint_pd(q_d[arm_index], qd_d[arm_index], obs.q[arm_index], obs.qd[arm_index],
@@ -353,7 +368,7 @@ def parallel_force(
             tau = tau + gravity_forces(system, obs.q).astype(tau.dtype)
         integral = state.force_integral + dt * force_error(params.f_d, f_n)
         info = {
-            "q_d": q_d, "qdot_d": qd_d, "eta_d": out.q[n:],
+            "q_d": q_d, "qdot_d": qd_d, "eta_d": q_tilde_d[n:],
             "active": out.active, "rho": out.rho, "cost": out.cost, "costs": out.costs,
             "sigmas": jnp.concatenate([jnp.atleast_1d(s) for s in out.sigmas])
             if out.sigmas else jnp.zeros((0,)),
@@ -369,9 +384,20 @@ def parallel_force(
     return Controller(init=init, step=step, period=dt, name="parallel_force"), params
 
 
+def precompute_plan(planner_model, planner_params, q_tilde0, dt: float, steps: int, rho0=None):
+    """Run the planner alone for ``steps`` samples of ``dt`` (``lax.scan``, jitted) and return
+    its stacked :class:`~armhand_jax.planner.PlannerOutput`, the ``plan_table`` of
+    :func:`parallel_force`."""
+    from armhand_jax.planner import plan, planner_init
+
+    st = planner_init(planner_model, jnp.asarray(q_tilde0), None, rho0)
+    run = jax.jit(lambda p, s: plan(planner_model, p, s, dt, steps)[1])
+    return run(planner_params, st)
+
+
 # ----- registry: the 3.2 case study on the planar world ----------------------------------------
 _CASE_STUDY_KEYS = ("f_d", "K_P", "K_D", "k_F", "k_I", "arm_kp", "arm_kd", "period",
-                    "gravity_compensation", "rho0", "planner")
+                    "gravity_compensation", "rho0", "planner", "plan_dt", "duration")
 
 
 def from_world(system, world, cfg=None):
@@ -383,6 +409,8 @@ def from_world(system, world, cfg=None):
     ``rho0`` (initial smooth gains; 0 fades the tasks in, the default 1 starts them on) and
     ``planner``: keyword arguments of :func:`armhand_jax.planner.case_study.ch3_problem`
     (K_o, k_t, xi_d, w_d, q_limit, delta, k_jl, d_s, k_ca, cost_high, cost_low, mu, k_grad, ...).
+    With ``plan_dt`` and ``duration`` (s) the plan is precomputed (:func:`precompute_plan`) and
+    played back; otherwise the planner runs every control period with T = ``period``.
     """
     from armhand_jax.control import check_options
     from armhand_jax.planner.case_study import ch3_problem
@@ -397,8 +425,14 @@ def from_world(system, world, cfg=None):
     if "period" not in cfg:
         cfg["period"] = float(world.mj_model.opt.timestep)
     cfg.setdefault("k_F", (12.5, 12.5, 1.25, 1.25))
+    plan_dt, duration = cfg.pop("plan_dt", None), cfg.pop("duration", None)
+    table = None
+    if plan_dt is not None and duration is not None:
+        steps = int(np.ceil(float(duration) / float(plan_dt))) + 1
+        table = precompute_plan(prob.model, prob.params, prob.q_tilde0, float(plan_dt), steps,
+                                rho0)
     return parallel_force(system, prob.model, prob.params, prob.eta0, prob.push_directions,
-                          prob.f_d, planner_rho=rho0, **cfg)
+                          prob.f_d, planner_rho=rho0, plan_table=table, plan_dt=plan_dt, **cfg)
 
 
 try:  # join the controller registry when the control package provides it

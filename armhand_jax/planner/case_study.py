@@ -117,6 +117,7 @@ def ch3_problem(
     cost_high: float = 0.05,
     cost_low: float = 0.01,
     mu: float = 20.0,
+    reinsert_step: float = 1.0,
     damping: float = 1e-4,
     task_damping: float = 1e-6,
     arm_weight: float = 4.0,
@@ -284,7 +285,7 @@ def ch3_problem(
         k_grad=f(k_grad),
         damping=f(damping),
         task_damping=f(task_damping),
-        supervisor=supervisor_params(cost_high, cost_low, mu),
+        supervisor=supervisor_params(cost_high, cost_low, mu, reinsert_step),
     )
     weights = whole_system_weights(system, n_eta, arm_weight)
     weights[n:] = passive_weight
