@@ -27,6 +27,12 @@ Sign conventions that the printed equations leave open (see each docstring):
 * In (4.6) the virtual-force term is taken as p_fnabla = k_fnabla f_nabla = -k_fnabla nabla U,
   the sign of the closed loop (B.9) in the proof of Theorem 2, so the fingers slide *down* U.
   Read literally with f_nabla of (4.3), the printed p_fnabla = -k_fnabla f_nabla would climb U.
+
+Choices of the :func:`object_impedance` Controller beyond the printed equations (each off or
+neutral by default unless stated): the finger-level gains k_fc, k_fnabla are read with positions
+in millimetres (``length_unit=1e-3``, on by default, see its docstring); an optional posture
+spring on the internal motions (``null_stiffness``); optional contact-model weights of the grasp
+pseudo-inverse (2.70) (``tangential_weight``); a damped fingertip pseudo-inverse (``damping``).
 """
 
 from __future__ import annotations
