@@ -1,0 +1,168 @@
+"""The differentiable step against plain mjx.step (forward), finite differences and MJX's own
+forward-mode derivative (reverse), plus the divergence flag and the gradient guard."""
+
+import importlib.metadata
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+from mujoco import mjx
+from test_sim_worlds import PINCH_XML, fast_jit
+
+from armhand_jax.errors import InputError
+from armhand_jax.sim import step as sstep
+
+N_STEPS = 40
+
+
+@pytest.fixture(scope="module")
+def world():
+    m = mujoco.MjModel.from_xml_string(PINCH_XML)
+    mx = mjx.put_model(m, impl="jax")
+    d = mujoco.MjData(m)
+    mujoco.mj_resetDataKeyframe(m, d, 0)
+    dx = mjx.make_data(mx).replace(qpos=jnp.asarray(d.qpos))
+    # constant joint torques so that arms, pads and box all move
+    qfrc = np.zeros(m.nv)
+    qfrc[[0, 1, 3, 4]] = [0.05, -0.03, -0.04, 0.02]
+    return m, mx, dx.replace(qfrc_applied=jnp.asarray(qfrc))
+
+
+def _roll(step_fn):
+    def f(mx, dx):
+        def body(d, _):
+            d = step_fn(mx, d)
+            return d, (d.qpos, d.qvel, d.qacc, d._impl.efc_force)
+        return jax.lax.scan(body, dx, None, length=N_STEPS)[1]
+    return fast_jit(f)
+
+
+@pytest.fixture(scope="module")
+def rollouts():
+    return _roll(mjx.step), _roll(sstep.step)
+
+
+@pytest.mark.parametrize("tolerance", [None, 0.0])
+def test_differentiable_step_equals_mjx_step_in_the_forward_pass(world, rollouts, tolerance):
+    """Same iterates, same early stop: equal to mjx.step to 1e-12 over 40 steps in which the
+    pad contacts carry up to 5 N, break and re-form (with the model's tolerance, and with
+    tolerance 0 so that every step runs all 4 iterations)."""
+    m, mx, dx = world
+    if tolerance is not None:
+        mx = mx.replace(opt=mx.opt.replace(tolerance=jnp.full_like(mx.opt.tolerance,
+                                                                   tolerance)))
+    ref, ours = rollouts[0](mx, dx), rollouts[1](mx, dx)
+    for a, b in zip(ref, ours, strict=True):
+        np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=0, atol=1e-12)
+    active = np.abs(np.asarray(ref[3])).sum(axis=1)
+    assert (active > 2.0).sum() >= 10 and (active == 0).any()  # contacts made and broken
+
+
+def test_split_step_equals_mujoco_c_step_at_converged_solver(world):
+    """step2(step1(d)) against mj_step of MuJoCo C (100 solver iterations in both, so both
+    solve the same convex problem to round-off): qpos within 1e-9 after 40 steps."""
+    m, mx, dx = world
+    m2 = mujoco.MjModel.from_xml_string(PINCH_XML)
+    m2.opt.iterations, m2.opt.ls_iterations = 100, 50
+    mx2 = mjx.put_model(m2, impl="jax")
+    d = mujoco.MjData(m2)
+    mujoco.mj_resetDataKeyframe(m2, d, 0)
+    d.qfrc_applied[:] = np.asarray(dx.qfrc_applied)
+    for _ in range(N_STEPS):
+        mujoco.mj_step(m2, d)
+    f = fast_jit(lambda mm, dd: jax.lax.scan(lambda c, _: (sstep.step(mm, c), None), dd, None,
+                                             length=N_STEPS)[0])
+    out = f(mx2, dx)
+    np.testing.assert_allclose(np.asarray(out.qpos), d.qpos, atol=1e-9)
+
+
+def _loss_fn(step_fn, mx, dx, n=30):
+    box_z = 7  # qpos index of the box's vertical slide
+
+    def loss(damping):
+        mm = mx.replace(dof_damping=mx.dof_damping.at[0].set(damping))
+
+        def body(d, _):
+            return step_fn(mm, d), None
+        d, _ = jax.lax.scan(body, dx, None, length=n)
+        return d.qpos[box_z] + d.qpos[0]
+    return loss
+
+
+def test_reverse_gradient_matches_central_differences_and_mjx_forward_mode(world):
+    """d(loss)/d(arm damping) through 30 contact steps: reverse mode through the fixed-count
+    solver = central differences (eps 1e-6, float64) = forward mode through MJX's own
+    while_loop solver (an independent derivative of the unmodified step)."""
+    _, mx, dx = world
+    ours = _loss_fn(sstep.step, mx, dx)
+    theirs = _loss_fn(mjx.step, mx, dx)
+    x0 = 0.05
+    g = float(fast_jit(jax.grad(ours))(x0))
+    f = fast_jit(jax.vmap(ours))
+    eps = 1e-6
+    fp, fm = np.asarray(f(jnp.array([x0 + eps, x0 - eps])))
+    fd = (fp - fm) / (2 * eps)
+    _, jvp = fast_jit(lambda x: jax.jvp(theirs, (x,), (1.0,)))(x0)
+    assert abs(g) > 1e-3  # the loss really depends on the damping
+    np.testing.assert_allclose(g, fd, rtol=1e-5)
+    np.testing.assert_allclose(g, float(jvp), rtol=1e-9)
+
+
+# ---------------------------------------------------------------------------------------------
+def test_is_diverged_flags_non_finite_and_huge_states(world):
+    _, _, dx = world
+    f = jax.jit(sstep.is_diverged)
+    assert not bool(f(dx))
+    assert bool(f(dx.replace(qpos=dx.qpos.at[3].set(jnp.nan))))
+    assert bool(f(dx.replace(qvel=dx.qvel.at[0].set(1e5))))
+    assert bool(f(dx.replace(qacc=dx.qacc.at[0].set(-jnp.inf))))
+    lim = sstep.DivergenceLimits(qpos=0.1)
+    assert bool(sstep.is_diverged(dx.replace(qpos=dx.qpos.at[0].set(0.2)), lim))
+
+
+def test_guard_zeroes_the_gradient_of_flagged_worlds_where_where_alone_gives_nan():
+    """f(x) = sqrt(x) for x >= 0; a 'diverged' world x = -1 is masked with where. Without the
+    guard its NaN reaches the gradient of the batch sum; with it the gradient is exact for
+    the good world (1 / (2 sqrt x)) and zero for the flagged one."""
+    def fn(x):
+        y = jnp.sqrt(x)
+        return y, x < 0
+
+    def loss(xs, guard):
+        f = sstep.guarded(fn) if guard else fn
+        y, flag = jax.vmap(f)(xs)
+        return jnp.sum(jnp.where(flag, 0.0, y))
+
+    xs = jnp.array([4.0, -1.0])
+    g_plain = jax.grad(loss)(xs, False)
+    assert np.isnan(np.asarray(g_plain)).any()
+    g = jax.grad(loss)(xs, True)
+    np.testing.assert_allclose(np.asarray(g), [0.25, 0.0], rtol=1e-15)
+    # a shared (unbatched) parameter: the flagged world's contribution is cut, not NaN
+    gs = jax.grad(lambda s: loss(xs * s, True))(1.0)
+    np.testing.assert_allclose(float(gs), 0.25 * 4.0, rtol=1e-15)
+
+
+# ---------------------------------------------------------------------------------------------
+def test_step_refuses_the_cg_solver_and_rk4(world):
+    m, _, _ = world
+    m2 = mujoco.MjModel.from_xml_string(PINCH_XML.replace(
+        'iterations="4"', 'iterations="4" solver="CG"'))
+    mx2 = mjx.put_model(m2, impl="jax")
+    with pytest.raises(InputError, match="CG solver"):
+        sstep.step(mx2, mjx.make_data(mx2))
+    m3 = mujoco.MjModel.from_xml_string(PINCH_XML.replace(
+        'iterations="4"', 'iterations="4" integrator="RK4"'))
+    mx3 = mjx.put_model(m3, impl="jax")
+    with pytest.raises(InputError, match="RK4"):
+        sstep.step(mx3, mjx.make_data(mx3))
+
+
+def test_step_module_refuses_an_mjx_version_it_was_not_written_for(monkeypatch):
+    monkeypatch.setattr(importlib.metadata, "version", lambda name: "3.99.0")
+    with pytest.raises(ImportError, match="written for mujoco-mjx 3.17"):
+        sstep._check_mjx_version()
+    monkeypatch.setattr(importlib.metadata, "version", lambda name: "3.17.4")
+    assert sstep._check_mjx_version() == "3.17.4"
