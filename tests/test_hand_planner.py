@@ -12,6 +12,7 @@ import pytest
 import scipy.integrate
 import scipy.linalg
 
+from armhand_jax import grasp
 from armhand_jax.control import hand_planner as hp
 from armhand_jax.errors import InputError
 from armhand_jax.spatial import axis_angle_to_quat, quat_to_mat, skew
@@ -190,19 +191,38 @@ def test_thesis_normal_force_set_point_is_self_balancing_through_the_grasp_matri
     f = (np.array([5.0, 5.0, 10.0])[:, None] * -n).reshape(-1)  # fingers push along -n
     G = _grasp_matrix(p, np.zeros(3))
     np.testing.assert_allclose(G @ f, np.zeros(6), atol=1e-12)
-    out = hp.self_balancing_normal_forces(jnp.asarray(p), jnp.asarray(n),
-                                          jnp.array([5.0, 5.0, 10.0]))
-    np.testing.assert_allclose(np.asarray(out), [5.0, 5.0, 10.0], atol=1e-6)
+    f_n, f_I = hp.self_balancing_forces(jnp.asarray(p), jnp.asarray(n),
+                                        jnp.array([5.0, 5.0, 10.0]))
+    np.testing.assert_allclose(np.asarray(f_n), [5.0, 5.0, 10.0], atol=1e-6)
+    np.testing.assert_allclose(np.asarray(f_I).reshape(-1), f, atol=1e-6)
 
 
 def test_unbalanced_normal_forces_are_projected_to_the_nearest_internal_set():
     p, n = _barrett_grasp()
-    out = np.asarray(hp.self_balancing_normal_forces(jnp.asarray(p), jnp.asarray(n),
-                                                     jnp.array([5.0, 5.0, 7.0])))
-    # The internal normal forces of this grasp span (1, 1, 2): the projection is (4, 4, 8).
-    np.testing.assert_allclose(out, [4.0, 4.0, 8.0], atol=1e-6)
+    f_n, f_I = hp.self_balancing_forces(jnp.asarray(p), jnp.asarray(n),
+                                        jnp.array([5.0, 5.0, 7.0]))
+    # Net force -3 N along x, spread least-norm over the three contacts: (4, 4, 8) N.
+    np.testing.assert_allclose(np.asarray(f_n), [4.0, 4.0, 8.0], atol=1e-6)
     G = _grasp_matrix(p, np.zeros(3))
-    np.testing.assert_allclose(G @ (out[:, None] * -n).reshape(-1), 0.0, atol=1e-6)
+    np.testing.assert_allclose(G @ np.asarray(f_I).reshape(-1), 0.0, atol=1e-6)
+
+
+def test_self_balancing_set_point_survives_a_slightly_asymmetric_grasp():
+    # Perturbed contacts (0.1 mm, 10 mrad normals): frictionless internal forces vanish, the
+    # hard-finger projection keeps the squeeze within 0.5 % and balances it exactly.
+    rng = np.random.default_rng(5)
+    p, n = _barrett_grasp()
+    p = p + 1e-4 * rng.normal(size=p.shape)
+    n = n + 1e-2 * rng.normal(size=n.shape)
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    f_n, f_I = hp.self_balancing_forces(jnp.asarray(p), jnp.asarray(n),
+                                        jnp.array([5.0, 5.0, 10.0]))
+    np.testing.assert_allclose(np.asarray(f_n), [5.0, 5.0, 10.0], rtol=5e-3)
+    G = _grasp_matrix(p, np.zeros(3))
+    np.testing.assert_allclose(G @ np.asarray(f_I).reshape(-1), 0.0, atol=1e-6)
+    Gn = np.stack([np.concatenate([-ni, np.cross(pi, -ni)])
+                   for pi, ni in zip(p, n, strict=True)], axis=1)
+    assert np.linalg.matrix_rank(Gn, tol=1e-8) == 3  # no frictionless internal force here
 
 
 def test_projection_of_random_grasps_has_zero_net_wrench_and_is_idempotent():
@@ -212,22 +232,24 @@ def test_projection_of_random_grasps_has_zero_net_wrench_and_is_idempotent():
         n = rng.normal(size=(N, 3))
         n /= np.linalg.norm(n, axis=1, keepdims=True)
         p = 0.05 * n + 0.03 * rng.normal(size=(N, 3))
-        out = np.asarray(hp.self_balancing_normal_forces(jnp.asarray(p), jnp.asarray(n),
-                                                         jnp.asarray(rng.uniform(1, 9, N))))
+        f_n, f_I = hp.self_balancing_forces(jnp.asarray(p), jnp.asarray(n),
+                                            jnp.asarray(rng.uniform(1, 9, N)))
         G = _grasp_matrix(p, np.zeros(3))
-        np.testing.assert_allclose(G @ (out[:, None] * -n).reshape(-1), 0.0, atol=1e-6)
-        again = np.asarray(hp.self_balancing_normal_forces(jnp.asarray(p), jnp.asarray(n),
-                                                           jnp.asarray(out)))
-        # idempotent up to the projector's Tikhonov damping (10 uN here)
-        np.testing.assert_allclose(again, out, atol=1e-4)
+        f_I = np.asarray(f_I)
+        np.testing.assert_allclose(G @ f_I.reshape(-1), 0.0, atol=1e-6)
+        np.testing.assert_allclose(np.asarray(f_n), -np.sum(n * f_I, axis=1), atol=1e-12)
+        # the internal forces are a fixed point of the projection
+        G_h = np.asarray(grasp.grasp_matrix(jnp.asarray(p), jnp.asarray(n), "hard_finger"))
+        again = np.asarray(grasp.null_space_projector(jnp.asarray(G_h))) @ f_I.reshape(-1)
+        np.testing.assert_allclose(again, f_I.reshape(-1), atol=1e-6)
 
 
 def test_self_balancing_projection_has_a_finite_gradient_for_a_degenerate_grasp():
-    # All contacts at one point along one line: G has rank 1.
+    # All contacts at one point along one line: G has rank 3.
     n = jnp.array([[1.0, 0, 0], [-1.0, 0, 0], [1.0, 0, 0]])
 
     def f(pp):
-        return jnp.sum(hp.self_balancing_normal_forces(pp, n, jnp.array([5.0, 5.0, 10.0])))
+        return jnp.sum(hp.self_balancing_forces(pp, n, jnp.array([5.0, 5.0, 10.0]))[0])
 
     g = jax.grad(f)(jnp.zeros((3, 3)))
     assert np.all(np.isfinite(np.asarray(g)))

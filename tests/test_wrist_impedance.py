@@ -392,8 +392,9 @@ def closed_loop(seven_arm):
 
     system = seven_arm
     ctrl, params = wi.wrist_impedance_controller(
-        system, arm="arm", object_mass=0.0,
-        gains={"hand": {"C_f": 1e-12, "C_I": 1e-12}})
+        system, arm="arm", object_mass=0.0, force_feedforward=False,
+        gains={"hand": {"C_f": 1e-12, "C_I": 1e-12},
+               "joint": {"kp_finger": 0.5, "kd_finger": 0.005}})  # light test fingers
     m = system.mj_model
     d = mujoco.MjData(m)
     d.qpos[:] = np.asarray(system.qpos(jnp.asarray(Q_SEVEN)))

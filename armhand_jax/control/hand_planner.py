@@ -261,23 +261,32 @@ def normal_jacobian(J_p: Array, normals: Array) -> Array:
 # ----------------------------------------------------------------------------------------------
 # Self-balancing desired internal forces
 # ----------------------------------------------------------------------------------------------
-def self_balancing_normal_forces(r: Array, normals: Array, f_nd: Array,
-                                 damping: float = grasp.DEFAULT_DAMPING) -> Array:
-    """Nearest self-balancing set of normal forces to ``f_nd`` (N,): N(G) f_nd.
+def self_balancing_forces(r: Array, normals: Array, f_nd: Array,
+                          damping: float = grasp.DEFAULT_DAMPING) -> tuple[Array, Array]:
+    """Nearest self-balancing (internal) contact forces to the desired normal forces ``f_nd``.
 
-    The desired forces of (5.1) must be internal forces: zero net wrench on the object, i.e.
-    in the null space of the frictionless grasp matrix G of the contacts
-    (:func:`armhand_jax.grasp.grasp_matrix`, compressive forces positive).
-    N(G) = I - G^+ G is the orthogonal projector (:func:`armhand_jax.grasp.null_space_projector`,
-    damped so a rank-deficient grasp such as the symmetric one of 5.2, with all normals in one
-    plane, keeps a finite gradient).
+    The desired forces of (5.1) must be internal forces: zero net wrench on the object. The
+    squeeze ``f_j = f_nd_j (-n_j)`` is projected on the null space of the hard-finger grasp
+    matrix G of the contacts (:func:`armhand_jax.grasp.grasp_matrix`,
+    :func:`armhand_jax.grasp.null_space_projector`, least-norm correction): f_I = N(G) f. With
+    friction the internal forces of three or more contacts always span at least three
+    dimensions, so the projection is robust to a grasp that is slightly off symmetric (a
+    frictionless set of three normals has internal forces only in special configurations, such
+    as the symmetric grasp of 5.2). For a set that already balances (5, 5, 10 N on the
+    symmetric grasp) f_I = f exactly.
 
     Args:
       r: (N, 3) contact points relative to the object centre; normals: (N, 3) outward unit
         normals of the object; f_nd: (N,) desired compressive normal forces.
+
+    Returns:
+      (f_n (N,), f_I (N, 3)): the compressive normal components -n_j . f_I_j of the internal
+      forces (the set points of the normal planner) and the internal forces themselves.
     """
-    G = grasp.grasp_matrix(r, normals, "frictionless")
-    return grasp.null_space_projector(G, damping=damping) @ f_nd
+    G = grasp.grasp_matrix(r, normals, "hard_finger")
+    f = (-f_nd[:, None] * normals).reshape(-1)
+    f_I = (grasp.null_space_projector(G, damping=damping) @ f).reshape(-1, 3)
+    return -jnp.einsum("ji,ji->j", normals, f_I), f_I
 
 
 def check_normal_setpoint(f_nd) -> np.ndarray:
@@ -304,5 +313,5 @@ __all__ = [
     "planner_init",
     "planner_reference",
     "planner_step",
-    "self_balancing_normal_forces",
+    "self_balancing_forces",
 ]

@@ -278,15 +278,15 @@ def wrist_compensation(system, arm, q: Array, contact_points: Array, contact_for
 # The chapter 5 controller (Fig. 5.1): hand planner 100 Hz, impedance + CLIK 500 Hz
 # ----------------------------------------------------------------------------------------------
 #: Default gains (SI units). Hand: the normal planner (5.1)/(5.8) per finger; arm: the filter
-#: (5.2), critically damped per axis; CLIK (5.7): K_v = 2 sqrt(K); joint tracking by inverse
-#: dynamics, K_p (1/s^2) and K_d (1/s) per arm/finger joint.
+#: (5.2), critically damped per axis; CLIK (5.7): K_v = 2 sqrt(K); arm joints tracked by inverse
+#: dynamics (K_p in 1/s^2, K_d in 1/s), finger joints by a PD in N m/rad, N m s/rad.
 DEFAULT_GAINS = {
     "hand": {"M": 1.0, "K_d": 40.0, "K_p": 400.0, "C_f": 2e-4, "C_I": 4e-3},
     "impedance": {"M_d": [5.0, 5.0, 5.0, 0.5, 0.5, 0.5],
                   "K_d": [100.0, 100.0, 100.0, 6.3, 6.3, 6.3],
                   "K_p": [500.0, 500.0, 500.0], "K_o": [20.0, 20.0, 20.0]},
     "clik": {"K": 400.0, "K_v": 40.0, "k_s": 5.0},
-    "joint": {"kp_arm": 2500.0, "kd_arm": 100.0, "kp_finger": 2500.0, "kd_finger": 100.0},
+    "joint": {"kp_arm": 2500.0, "kd_arm": 100.0, "kp_finger": 10.0, "kd_finger": 0.1},
 }
 #: The experiment of 5.2 is not compliant along/about the base y axis.
 DEFAULT_MASK = (1.0, 0.0, 1.0, 1.0, 0.0, 1.0)
@@ -294,11 +294,12 @@ DEFAULT_MASK = (1.0, 0.0, 1.0, 1.0, 0.0, 1.0)
 
 class HandOut(NamedTuple):
     """Held output of the hand stage, per finger (N,): reference squeeze dx (m, into the
-    object along the normal), its rate nu and acceleration nudot."""
+    object along the normal), its rate nu and acceleration nudot; the desired forces f_nd."""
 
     dx: Array
     nu: Array
     nudot: Array
+    f_nd: Array
 
 
 class HandState(NamedTuple):
@@ -309,11 +310,13 @@ class HandState(NamedTuple):
 
 
 class ArmOut(NamedTuple):
-    """Held output of the arm stage: joint references q_r, qd_r, qdd_r, each (n,)."""
+    """Held output of the arm stage: joint references q_r, qd_r, qdd_r, each (n,), and the
+    outward contact normals n_palm (N, 3) in palm coordinates."""
 
     q_r: Array
     qd_r: Array
     qdd_r: Array
+    n_palm: Array
 
 
 class ArmState(NamedTuple):
@@ -377,7 +380,8 @@ def wrist_impedance_controller(system, world=None, *, arm=0, arm_period: float =
                                normals=None, gains=None, mask=DEFAULT_MASK,
                                trajectory=(), compensation: str = "static",
                                object_mass=None, finger_coupling=None,
-                               sensor_site: str | None = None, clik_damping: float = 1e-3):
+                               sensor_site: str | None = None, clik_damping: float = 1e-3,
+                               force_feedforward: bool = True):
     """The chapter 5 controller of Fig. 5.1 as a multi-rate :class:`Controller`.
 
     * hand stage, every ``hand_period`` (100 Hz): the normal-projected internal-force planner
@@ -390,8 +394,9 @@ def wrist_impedance_controller(system, world=None, *, arm=0, arm_period: float =
       the contact forces (5.5) of the object's weight; ``"dynamic"``: (2.52) with measured
       velocities and reference accelerations and (5.4)), the impedance filter (5.2), and the
       redundant second-order CLIK (5.7) on Jbar = blockdiag(J_a, J_f^n) giving joint references.
-    * every arm period: joint-space tracking of the references by inverse dynamics of the
-      nominal model, tau = B (qdd_r + K_d (qd_r - qd) + K_p (q_r - q)) + C qd + g.
+    * every arm period: joint-space tracking of the references, by inverse dynamics of the
+      nominal model for the arm, tau = B (qdd_r + K_d (qd_r - qd) + K_p (q_r - q)) + C qd + g,
+      and a stiff PD (plus the static torque of the desired squeeze) for the fingers.
 
     Args:
       system: the controller's nominal system (one arm's joints and fingers are controlled;
@@ -410,11 +415,16 @@ def wrist_impedance_controller(system, world=None, *, arm=0, arm_period: float =
       object_mass: nominal object mass for (5.4)/(5.5) (default: the nominal system's object
         body mass; 0 when it has none).
       finger_coupling: optional {finger name: [ratio per joint]} of an underactuated finger,
-        q_f = q_f0 + ratios * theta; a ratio 0 holds that joint (e.g. a fixed spread).
+        q_f = q_f0 + ratios * theta (default: ``world.meta["couplings"]``); a ratio 0 holds
+        that joint (e.g. a fixed spread). The CLIK then moves theta, and the finger's torques
+        are applied on its motor joint only (the joint of largest ratio).
       sensor_site: the site of the wrist force/torque sensor, whose moment is moved to the palm
         origin; default: the site of a force sensor between the arm's last joint and its palm
         (none found: the moment is taken about the palm origin).
       clik_damping: damping of the CLIK's pseudo-inverse.
+      force_feedforward: add the static finger torques J^T f of the desired squeeze to the
+        fingers' position loop (as the initial grasp's holding torques do); the planner (5.1)
+        then regulates the remaining force error through the position references.
 
     Returns:
       ``(controller, params)``: params ``{"hand": PlannerGains, "arm": ArmParams, "joint":
@@ -450,6 +460,16 @@ def wrist_impedance_controller(system, world=None, *, arm=0, arm_period: float =
         raise ConfigError(f"controller.wrist_impedance.mask: 6 values, got {mask_v.shape}")
 
     # --- reduced CLIK coordinates: T maps them to q (arm joints, then finger coordinates)
+    meta = getattr(world, "meta", None) or {}
+    if finger_coupling is None and "couplings" in meta:  # (distal, proximal, ratio), q indices
+        finger_coupling = {}
+        for dist, prox, r in meta["couplings"]:
+            for f in fingers:
+                qi = list(f.q_index)
+                if int(dist) in qi and int(prox) in qi:
+                    c = finger_coupling.setdefault(f.name, [0.0] * len(qi))
+                    c[qi.index(int(prox))] = 1.0
+                    c[qi.index(int(dist))] = float(r)
     coupling = dict(finger_coupling or {})
     for name in coupling:
         if name not in [f.name for f in fingers]:
@@ -468,6 +488,18 @@ def wrist_impedance_controller(system, world=None, *, arm=0, arm_period: float =
         else:
             cols.extend(np.eye(n)[:, j] for j in f.q_index)
     T = np.stack(cols, axis=1)  # (n, n_red)
+    # Torques of a coupled finger go to its motor joint (the joint of largest ratio c_m):
+    # the generalized force on theta is c^T tau_f, which c_m tau_m on the motor alone gives.
+    to_motors = np.eye(n)
+    for f in fingers:
+        if f.name in coupling:
+            c = np.asarray(coupling[f.name], float)
+            mi = int(np.argmax(np.abs(c)))
+            rows = np.zeros((len(c), n))
+            rows[mi, f.q_index] = c / c[mi]
+            for k in np.flatnonzero(c == 0):  # held joints keep their own torque
+                rows[k, f.q_index[k]] = 1.0
+            to_motors[f.q_index] = rows
     n_red = T.shape[1]
     m_task = 6 + N
     idx = np.asarray([system.fingers.index(f) for f in fingers])  # this arm's fingers
@@ -503,13 +535,11 @@ def wrist_impedance_controller(system, world=None, *, arm=0, arm_period: float =
                 break
 
     # --- object mass (nominal) and normals
-    ob = system.object_body_id
+    ob = system.object_body_id  # nominal object mass and inertia: the MJX model's leaves
     if object_mass is None:
-        object_mass = float(system.mj_model.body_mass[ob]) if ob >= 0 else 0.0
-    object_inertia = (jnp.asarray(system.mj_model.body_inertia[ob]) if ob >= 0
-                      else jnp.zeros(3))
+        object_mass = system.model.body_mass[ob] if ob >= 0 else 0.0
+    object_inertia = system.model.body_inertia[ob] if ob >= 0 else jnp.zeros(3)
     normals_obj = None
-    meta = getattr(world, "meta", None) or {}
     if normals is None and "contacts" in meta and "normal_object" in meta["contacts"]:
         normals_obj = np.asarray(meta["contacts"]["normal_object"], float)
         if normals_obj.shape != (N, 3):
@@ -554,18 +584,18 @@ def wrist_impedance_controller(system, world=None, *, arm=0, arm_period: float =
     # --- hand stage -----------------------------------------------------------------------
     def hand_init(params, obs):
         _, _, _, tips, n_w = geometry(obs)
-        f_nd = hp.self_balancing_normal_forces(tips - obs.object_pos, n_w,
-                                               jnp.asarray(f_des, tips.dtype))
+        f_nd, _ = hp.self_balancing_forces(tips - obs.object_pos, n_w,
+                                           jnp.asarray(f_des, tips.dtype))
         z = jnp.zeros(N, tips.dtype)
         return HandState(planner=hp.normal_planner_init(N, tips.dtype), f_nd=f_nd), \
-            HandOut(dx=z, nu=z, nudot=z)
+            HandOut(dx=z, nu=z, nudot=z, f_nd=f_nd)
 
     def hand_step(params, state, obs, t, held):
         gains_h = jax.tree_util.tree_map(base.positive, params)
         f_n = obs.normal_force[idx]
         planner, nudot = hp.normal_planner_step(gains_h, state.planner, state.f_nd, f_n,
                                                 dt_hand)
-        out = HandOut(dx=planner.dx, nu=planner.nu, nudot=nudot)
+        out = HandOut(dx=planner.dx, nu=planner.nu, nudot=nudot, f_nd=state.f_nd)
         return state._replace(planner=planner), out, {
             "force_error": state.f_nd - f_n, "f_nd": state.f_nd}
 
@@ -619,7 +649,7 @@ def wrist_impedance_controller(system, world=None, *, arm=0, arm_period: float =
             seg_p0=jnp.stack(p0s), seg_q0=jnp.stack(q0s), seg_p1=jnp.stack(p1s),
             seg_q1=jnp.stack(q1s), vdot_r=z6)
         zn = jnp.zeros(n, dtype)
-        return state, ArmOut(q_r=obs.q, qd_r=zn, qdd_r=zn)
+        return state, ArmOut(q_r=obs.q, qd_r=zn, qdd_r=zn, n_palm=state.n_palm)
 
     def arm_step(params, state, obs, t, held):
         imp = ImpedanceGains(*(base.positive(x) for x in params.impedance))
@@ -633,7 +663,7 @@ def wrist_impedance_controller(system, world=None, *, arm=0, arm_period: float =
         if site_id >= 0:
             h_a = shift_wrench(h_a, kin.data.site_xpos[site_id], p_a)
         n_w = state.n_palm @ R_a.T
-        g_vec = jnp.asarray(system.mj_model.opt.gravity, p_a.dtype)
+        g_vec = jnp.asarray(system.model.opt.gravity, p_a.dtype)
         g_o = jnp.concatenate([-object_mass * g_vec, jnp.zeros(3, p_a.dtype)])
         if compensation == "static":  # (5.3) with the contact forces of (5.5)
             f_c = contact_force_estimate(tips - obs.object_pos, n_w, g_o)
@@ -651,6 +681,9 @@ def wrist_impedance_controller(system, world=None, *, arm=0, arm_period: float =
             h_comp = wrist_compensation(system, ia, obs.q, tips, f_c, obs.qd,
                                         held["arm"].qdd_r, v_a, a_a)
         h = interaction_wrench(h_a, h_comp, mask_j)
+        # A force/torque sensor is an acceleration-stage quantity: the engines report zero
+        # before the first physics step, so the filter ignores the wrench at t = 0.
+        h = jnp.where(jnp.asarray(t) < 0.5 * dt_arm, jnp.zeros_like(h), h)
         ref, vdot_r = impedance_step(imp, target, state.ref, h, dt_arm)
         # second-order CLIK (5.7) on the arm wrist and the finger squeezes
         Tj = jnp.asarray(T, p_a.dtype)
@@ -666,7 +699,8 @@ def wrist_impedance_controller(system, world=None, *, arm=0, arm_period: float =
         xi_dd = clik2.clik2_redundant_accel(J, J_dot, state.clik.qd, v_r, a_r, e_p, K_v, K, k_s,
                                             clik_damping)
         xi = clik2.clik_integrate(state.clik, xi_dd, dt_arm)
-        out = ArmOut(q_r=state.q_init + Tj @ xi.q, qd_r=Tj @ xi.qd, qdd_r=Tj @ xi_dd)
+        out = ArmOut(q_r=state.q_init + Tj @ xi.q, qd_r=Tj @ xi.qd, qdd_r=Tj @ xi_dd,
+                     n_palm=state.n_palm)
         info = {"clik_error": e_p, "h": h, "h_a": h_a, "h_comp": h_comp,
                 "p_d": target.p, "quat_d": target.quat, "p_r": ref.p, "quat_r": ref.quat,
                 "p_a": p_a, "quat_a": mat_to_quat(R_a), "f_cE": f_c}
@@ -674,14 +708,26 @@ def wrist_impedance_controller(system, world=None, *, arm=0, arm_period: float =
 
     # --- joint tracking -------------------------------------------------------------------
     def combine(params, held, obs, t):
-        # joint-space inverse-dynamics tracking of the CLIK references on the nominal model:
-        # tau = B (qdd_r + K_d (qd_r - qd) + K_p (q_r - q)) + C qd + g
+        # Arm joints: inverse-dynamics tracking of the CLIK references on the nominal model,
+        # tau = B (qdd_r + K_d (qd_r - qd) + K_p (q_r - q)) + C qd + g (K_p in 1/s^2, K_d 1/s).
+        # Finger joints: the hand's position loop, a PD in torque units (the finger must be
+        # stiff against its pads for (5.1)'s position references to set the force), plus the
+        # static torque J^T f of the desired squeeze when ``force_feedforward``.
         kp, kd = base.positive(params["joint"].kp), base.positive(params["joint"].kd)
         out = held["arm"]
+        arm_j = jnp.asarray(is_arm, obs.q.dtype)
+        e, ed = out.q_r - obs.q, out.qd_r - obs.qd
         jd = dynamics.joint_dynamics(system, obs.q, obs.qd)
-        acc = out.qdd_r + kd * (out.qd_r - obs.qd) + kp * (out.q_r - obs.q)
-        tau = jd.mass @ acc + jd.bias
-        return base.command(system, tau=tau), {"joint_error": out.q_r - obs.q}
+        acc = out.qdd_r + arm_j * (kd * ed + kp * e)
+        tau = jd.mass @ acc + jd.bias + (1 - arm_j) * (kp * e + kd * ed)
+        if force_feedforward:
+            kin = kinematics.forward_kinematics(system, obs.q)
+            n_in = -(out.n_palm @ kin.palm_rot[ia].T)
+            f = held["hand"].f_nd[:, None] * n_in  # force of each finger on the object
+            fingers_j = jnp.asarray(finger_mask.sum(0), obs.q.dtype)
+            tau = tau + fingers_j * jnp.einsum("jkn,jk->n", kin.tip_jac[idx][:, :3, :], f)
+        tau = jnp.asarray(to_motors, acc.dtype) @ tau
+        return base.command(system, tau=tau), {"joint_error": e}
 
     stages = [base.Stage("hand", dt_hand, hand_init, hand_step),
               base.Stage("arm", dt_arm, arm_init, arm_step)]
