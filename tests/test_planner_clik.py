@@ -263,6 +263,25 @@ def test_primary_task_stays_exact_under_damped_secondary_projections():
     np.testing.assert_allclose(np.asarray(J @ out.qdot), np.asarray(G.T @ xc), atol=1e-10)
 
 
+def test_lower_tasks_do_not_leak_into_redundant_higher_tasks_under_a_damped_main_projector():
+    """Regression: task 1's row lies in the span of task 2's rows (eps_m and the symmetric grasp
+    of the case study), the main projector is damped (not idempotent); the lowest task must
+    still leave tasks 1 and 2 undisturbed."""
+    rng = _rng(8)
+    n = 10
+    J = jnp.asarray(rng.normal(size=(4, n)))
+    J2 = jnp.zeros((2, n)).at[0, 7].set(1.0).at[1, 8].set(1.0)
+    J1 = 0.006 * (J2[0:1] + J2[1:2])
+    J3 = jnp.asarray(rng.normal(size=(3, n)))
+    w = jnp.asarray(np.r_[np.full(7, 1.0), 100.0, 100.0, 1.0])
+    v = [jnp.array([0.3]), jnp.array([0.2, -0.1]), jnp.asarray(rng.normal(size=3)) * 50]
+    out = planned_velocity(J, jnp.eye(4), jnp.asarray(rng.normal(size=4)), [J1, J2, J3], v,
+                           jnp.ones(3), jnp.zeros(n), 0.0, w, 1e-2, 1e-6)
+    assert float(jnp.abs(J1 @ out.tasks[2]).max()) < 1e-9
+    assert float(jnp.abs(J2 @ out.tasks[2]).max()) < 1e-7
+    assert float(jnp.abs(J1 @ out.tasks[0]).max()) > 1e-4  # task 1 does move its variable
+
+
 def test_fading_a_task_out_of_the_stack_tends_continuously_to_the_law_without_it():
     J, J1, J2, G, xc, v1, v2, grad, w = _stack_problem(6)
     without = planned_velocity(J, G, xc, [J2], [v2], jnp.ones(1), grad, 2.0, w, 0.0, 1e-6)

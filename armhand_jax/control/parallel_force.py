@@ -425,6 +425,12 @@ def from_world(system, world, cfg=None):
     if "period" not in cfg:
         cfg["period"] = float(world.mj_model.opt.timestep)
     cfg.setdefault("k_F", (12.5, 12.5, 1.25, 1.25))
+    # The thesis's K_P = 2e5 I_3, K_D = 150 I_3 act on the planar pose (x, z, theta). On the
+    # world's links (Table 4.1 inertias) the rotational rows at 2e5 N m/rad are unstable at any
+    # affordable step (omega dt > 2 at 0.1 ms), so they default to 20 N m/rad, 0.2 N m s/rad;
+    # the translational rows keep the thesis's values (stable at a 0.1 ms step, not at 0.2 ms).
+    cfg.setdefault("K_P", (2e5, 2e5, 2e5, 20.0, 20.0, 20.0))
+    cfg.setdefault("K_D", (150.0, 150.0, 150.0, 0.2, 0.2, 0.2))
     plan_dt, duration = cfg.pop("plan_dt", None), cfg.pop("duration", None)
     table = None
     if plan_dt is not None and duration is not None:

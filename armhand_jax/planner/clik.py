@@ -186,11 +186,12 @@ def augmented_projection(
 
     ``J^A_h = [J~; J_t1; ...; J_t(h-1)]`` for h = 1..m+1; ``N(J^A_1) = N(J~) = N_o``. The
     projectors are computed recursively in the W-scaled coordinates,
-    ``P_h = P_(h-1) - r_h A_h^+ A_h`` with ``A_h = J'_th P_(h-1)`` and the damped inverse
-    ``A^+ = A^T (A A^T + task_damping^2 I)^-1``. With ``r_h = 1`` and ``task_damping = 0`` this is
-    the projector of the stacked matrix (independent rows); for any damping and weights it keeps
-    ``J~ N(J^A_h) = J~ N_o`` exactly, so lower terms never disturb the main task. Rank-deficient
-    stacks (conflicting tasks) need ``task_damping > 0``.
+    ``P_h = P_(h-1) - r_h P J'^T (J' P J'^T + task_damping^2 I)^-1 J' P`` with ``J' = J'_th`` and
+    ``P = P_(h-1)``. With ``r_h = 1``, ``task_damping = 0`` and an exact ``N_o`` (``damping = 0``)
+    this is the projector of the stacked matrix (independent rows), and ``J~ N(J^A_h) = 0``
+    exactly for every h, so lower terms never disturb the main task; with damping the leak is
+    of the order of the damping. Rank-deficient stacks (conflicting or redundant tasks) need
+    ``task_damping > 0``.
 
     ``stack_weights`` r (m,) in [0, 1] say how much each task takes part in the lower tasks'
     augmented Jacobians: 1 (or None) is the thesis's stack, 0 a task out of the stack, values in
@@ -215,8 +216,16 @@ def augmented_projection(
     for h, Jh in enumerate(task_jacobians):
         Jhs = Jh * s[None, :]
         pinvs.append(s[:, None] * _damped_right_pinv(Jhs, task_damping))
-        A = Jhs @ P
-        P = P - stack_weights[h] * (_damped_right_pinv(A, task_damping) @ A)
+        # P - P J^T (J P J^T + l^2 I)^-1 J P: J_h P_h ~ 0 even when P is not exactly idempotent
+        # (a damped main projector), unlike P - A^+ A with A = J P, whose error is amplified
+        # through near-singular directions of A.
+        PJt = P @ Jhs.T
+        gram = Jhs @ PJt
+        m_h = gram.shape[0]
+        floor = 16 * jnp.finfo(P.dtype).eps * (jnp.trace(gram) / m_h + jnp.finfo(P.dtype).tiny)
+        lam2 = jnp.asarray(task_damping, dtype=P.dtype) ** 2 + floor
+        K = jnp.linalg.solve(0.5 * (gram + gram.T) + lam2 * jnp.eye(m_h, dtype=P.dtype), PJt.T)
+        P = P - stack_weights[h] * (PJt @ K)
         P = 0.5 * (P + P.T)
         Ps.append(P)
     Ps = jnp.stack(Ps)
