@@ -416,8 +416,9 @@ def wrist_impedance_controller(system, world=None, *, arm=0, arm_period: float =
         body mass; 0 when it has none).
       finger_coupling: optional {finger name: [ratio per joint]} of an underactuated finger,
         q_f = q_f0 + ratios * theta (default: ``world.meta["couplings"]``); a ratio 0 holds
-        that joint (e.g. a fixed spread). The CLIK then moves theta, and the finger's torques
-        are applied on its motor joint only (the joint of largest ratio).
+        that joint (e.g. a fixed spread). The CLIK then moves theta. With a world whose
+        actuators drive the q joints (:func:`armhand_jax.control.actuation_matrix`) the
+        command goes to the motors (``ctrl``), otherwise as joint torques (``tau``).
       sensor_site: the site of the wrist force/torque sensor, whose moment is moved to the palm
         origin; default: the site of a force sensor between the arm's last joint and its palm
         (none found: the moment is taken about the palm origin).
@@ -488,18 +489,11 @@ def wrist_impedance_controller(system, world=None, *, arm=0, arm_period: float =
         else:
             cols.extend(np.eye(n)[:, j] for j in f.q_index)
     T = np.stack(cols, axis=1)  # (n, n_red)
-    # Torques of a coupled finger go to its motor joint (the joint of largest ratio c_m):
-    # the generalized force on theta is c^T tau_f, which c_m tau_m on the motor alone gives.
-    to_motors = np.eye(n)
-    for f in fingers:
-        if f.name in coupling:
-            c = np.asarray(coupling[f.name], float)
-            mi = int(np.argmax(np.abs(c)))
-            rows = np.zeros((len(c), n))
-            rows[mi, f.q_index] = c / c[mi]
-            for k in np.flatnonzero(c == 0):  # held joints keep their own torque
-                rows[k, f.q_index[k]] = 1.0
-            to_motors[f.q_index] = rows
+    # With a world whose actuators drive the q joints, the torques go through its motors
+    # (a coupled finger's distal torque reaches its proximal motor by virtual work).
+    from armhand_jax import control as _control
+
+    A_act = _control.actuation_matrix(system, world) if world is not None else None
     n_red = T.shape[1]
     m_task = 6 + N
     idx = np.asarray([system.fingers.index(f) for f in fingers])  # this arm's fingers
@@ -726,7 +720,9 @@ def wrist_impedance_controller(system, world=None, *, arm=0, arm_period: float =
             f = held["hand"].f_nd[:, None] * n_in  # force of each finger on the object
             fingers_j = jnp.asarray(finger_mask.sum(0), obs.q.dtype)
             tau = tau + fingers_j * jnp.einsum("jkn,jk->n", kin.tip_jac[idx][:, :3, :], f)
-        tau = jnp.asarray(to_motors, acc.dtype) @ tau
+        if A_act is not None:
+            return base.command(system, ctrl=jnp.asarray(A_act, tau.dtype) @ tau,
+                                dtype=tau.dtype), {"joint_error": e}
         return base.command(system, tau=tau), {"joint_error": e}
 
     stages = [base.Stage("hand", dt_hand, hand_init, hand_step),
@@ -779,9 +775,12 @@ def _register() -> None:
     """Register :func:`wrist_impedance_controller` as controller ``"wrist_impedance"``."""
     from armhand_jax import control
 
-    def make(system, world, cfg):
+    def make(system, world, cfg, period=None):
         valid = control.options_of(wrist_impedance_controller, skip=2)
         control.check_options(cfg, valid, "controller.wrist_impedance")
+        cfg = dict(cfg)
+        if period is not None and "arm_period" not in cfg:
+            cfg["arm_period"] = period  # the engine's control period is the arm's (500 Hz)
         return wrist_impedance_controller(system, world, **cfg)
 
     control.register("wrist_impedance", make, replace=True)
