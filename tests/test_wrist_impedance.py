@@ -471,3 +471,44 @@ def test_controller_is_registered_and_rejects_unknown_options(seven_arm):
     from armhand_jax.control.base import positive
 
     np.testing.assert_allclose(np.asarray(positive(params["arm"].impedance.K_p)), 500.0)
+
+
+def test_wam_grasp_is_held_at_the_set_points_through_the_world_motors():
+    # The chapter 5 world: coupled fingers (meta couplings), motors (actuation matrix), pads;
+    # the plant is its own nominal model here, noise off, 0.4 s of the grasp phase.
+    import mujoco
+
+    from armhand_jax import worlds
+    from armhand_jax.sim import sensors
+
+    w = worlds.build({"name": "wam", "object": "handle_box"}, {"timestep": 0.001})
+    system = w.system
+    ctrl, params = wi.wrist_impedance_controller(system, w)
+    m = system.mj_model
+    d = mujoco.MjData(m)
+    d.qpos[:], d.qvel[:] = w.qpos0, w.qvel0
+    mujoco.mj_forward(m, d)
+    sm = sensors.sensor_model(system, noise=sensors.Noise(enabled=False))
+    truth = jax.jit(lambda raw, t: sensors.truth(sm, raw, t))
+    step = jax.jit(ctrl.step)
+    state = jax.jit(ctrl.init)(params, truth(sensors.raw_from_mujoco(sm, m, d), 0.0))
+    palm, ob = system.arms[0].palm_body_id, system.object_body_id
+
+    def obj_in_palm():
+        return d.xmat[palm].reshape(3, 3).T @ (d.xpos[ob] - d.xpos[palm])
+
+    rel0 = obj_in_palm()
+    n_sub = int(round(ctrl.period / m.opt.timestep))
+    for k in range(200):
+        state, cmd, info = step(params, state, truth(sensors.raw_from_mujoco(sm, m, d),
+                                                     k * ctrl.period), k * ctrl.period)
+        assert np.all(np.asarray(cmd.tau) == 0)  # commands go through the motors
+        d.ctrl[:] = np.asarray(cmd.ctrl)
+        for _ in range(n_sub):
+            mujoco.mj_step(m, d)
+    f_n = np.asarray(truth(sensors.raw_from_mujoco(sm, m, d), 0.0).normal_force)
+    np.testing.assert_allclose(f_n, [5.0, 5.0, 10.0], atol=0.4)
+    assert np.linalg.norm(obj_in_palm() - rel0) < 1e-3
+    # the distal joints follow their proximal ones at the world's ratio (underactuation)
+    q = d.qpos[system.qpos_adr]
+    np.testing.assert_allclose(q[[8, 10, 12]], q[[7, 9, 11]] / 3.0, atol=2e-3)
