@@ -175,7 +175,8 @@ def randomize(system: System, key: Array, n_worlds: int, cfg: RandomizeConfig | 
 
 def batched_fields(in_axes: mjx.Model) -> list[str]:
     """Names of the Model fields that carry the world axis."""
-    return [f.name for f in mjx.Model.fields() if getattr(in_axes, f.name, None) == 0]
+    leaves, _ = jax.tree_util.tree_flatten_with_path(in_axes)  # None fields have no leaves
+    return [path[0].name for path, v in leaves if v == 0]
 
 
 def world_model(model: mjx.Model, in_axes: mjx.Model, i: int) -> mjx.Model:
@@ -196,4 +197,10 @@ def to_mujoco(mj_model: mujoco.MjModel, model: mjx.Model, in_axes: mjx.Model | N
         if in_axes is not None:
             v = v[i]
         getattr(out, f)[...] = v
+    # MuJoCo C reads dof_M0 (the diagonal of M at qpos0, a compile-time constant) where MJX
+    # computes from the current masses: refresh it so both engines see the same plant. The
+    # other derived constants (invweight0, ...) stay as MJX has them.
+    scratch = copy.deepcopy(out)
+    mujoco.mj_setConst(scratch, mujoco.MjData(scratch))
+    out.dof_M0[:] = scratch.dof_M0
     return out
