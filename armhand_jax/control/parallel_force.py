@@ -406,7 +406,8 @@ def from_world(system, world, cfg=None):
 
     ``cfg`` keys: ``f_d`` (default 2, 2, 0.2, 0.2 N), ``K_P``, ``K_D``, ``k_F``, ``k_I``,
     ``arm_kp``, ``arm_kd``, ``period``, ``gravity_compensation`` (see :func:`parallel_force`),
-    ``rho0`` (initial smooth gains; 0 fades the tasks in, the default 1 starts them on) and
+    ``rho0`` (initial smooth gains; the default 0 fades the tasks in as (3.17) with tau = 0,
+    None starts them fully on) and
     ``planner``: keyword arguments of :func:`armhand_jax.planner.case_study.ch3_problem`
     (K_o, k_t, xi_d, w_d, q_limit, delta, k_jl, d_s, k_ca, cost_high, cost_low, mu, k_grad, ...).
     With ``plan_dt`` and ``duration`` (s) the plan is precomputed (:func:`precompute_plan`) and
@@ -420,7 +421,7 @@ def from_world(system, world, cfg=None):
     if world is None:
         raise InputError("parallel_force needs the planar box world (its contacts and charts)")
     f_d = cfg.pop("f_d", (2.0, 2.0, 0.2, 0.2))
-    rho0 = cfg.pop("rho0", None)
+    rho0 = cfg.pop("rho0", 0.0)
     prob = ch3_problem(system, world.meta, world.q0, f_d=f_d, **dict(cfg.pop("planner", {})))
     if "period" not in cfg:
         cfg["period"] = float(world.mj_model.opt.timestep)

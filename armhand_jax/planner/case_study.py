@@ -28,8 +28,14 @@ the tip site and (2.13) with the rest length l and dl_d = f_d / k along the norm
 The thesis's xi_d3 = -30 mm, xi_d4 = 84.5 mm are coordinates of its own charts; the stated intent
 (fingers 3 and 4 symmetric to fingers 1 and 2 about the object's centre) is reproduced by the
 default ``xi_d``: the mirror images (x -> -x) of the initial contacts of fingers 1 and 2 in the
-world's charts. The thesis does not give C-bar, C-underbar, mu, k_grad and gamma_s; the defaults
-here are choices documented in the issue note.
+world's charts. The thesis does not give C-bar, C-underbar, mu, k_grad and gamma_s. Defaults
+chosen here (they reproduce the thesis's qualitative findings in the planner, see the issue note):
+C-bar = 0.01, C-underbar = 0.002, mu = 100 1/s, k_grad = 5, gamma = (1, 1), a reinsertion
+prediction of 0.1 J^+ e ((3.15) prints the full step J^+ e, with which the manipulability task,
+far from its target, is never predicted safe again), and a weight of 100 on the sliding
+coordinates xi_3, xi_4 in W (printed: 1). With weight 1, sliding is so cheap that the main task's
+pseudo-inverse slides the contacts to correct pose errors and the projection N(J~) J_t^+ of the
+xi-tasks keeps about 1 % of their velocity: they converge at 0.3 1/s instead of k_t.
 """
 
 from __future__ import annotations
@@ -113,16 +119,16 @@ def ch3_problem(
     d_s: float = 0.05,
     k_ca: float = 1.0,
     gammas: Sequence[float] = (1.0, 1.0),
-    k_grad: float = 1.0,
-    cost_high: float = 0.05,
-    cost_low: float = 0.01,
-    mu: float = 20.0,
-    reinsert_step: float = 1.0,
+    k_grad: float = 5.0,
+    cost_high: float = 0.01,
+    cost_low: float = 0.002,
+    mu: float = 100.0,
+    reinsert_step: float = 0.1,
     damping: float = 1e-4,
     task_damping: float = 1e-6,
     arm_weight: float = 4.0,
     passive_weight: float = 1.0,
-    slide_weight: float | None = None,
+    slide_weight: float | None = 100.0,
     pad_model: str = "sphere",
     sliding: Sequence[int] = (2, 3),
     printed_joint_cost: bool = False,
