@@ -200,6 +200,13 @@ def forward_kinematics(system: System, q: Array, qpos_ref: Array | None = None) 
       :class:`Kinematics`, world frame, fingers in spec order, arms in spec order.
     """
     q, qpos_ref = _check_q(system, q, qpos_ref)
+    return _forward_kinematics(system, q, qpos_ref)
+
+
+@jax.jit
+def _forward_kinematics(system: System, q: Array, qpos_ref: Array | None) -> Kinematics:
+    # jitted once per system structure and signature: the single-purpose wrappers called
+    # together in one program share this trace, and eager calls run compiled code.
     d = mjx_kinematics(system, q, qpos_ref, com=False)
     dt = d.qpos.dtype
     tips = jnp.asarray(system.tip_site_ids)

@@ -225,28 +225,10 @@ def test_manipulability_is_the_product_of_singular_values_of_the_chain_jacobian(
     assert err < 1e-9, err
 
 
-_manip_grad = jax.jit(jax.value_and_grad(
-    lambda s, q, w: K.manipulability(s, q) @ w, argnums=1))
-
-
-def test_manipulability_gradient_is_finite_at_the_stretched_singular_arm(seven_arm):
-    # middle finger (on the arm's axis) at q = 0: the 6 x 10 chain Jacobian has rank 3
-    w_sel = jnp.array([1.0, 0.0, 0.0])
-    value, grad = _manip_grad(seven_arm, jnp.zeros(seven_arm.n), w_sel)
-    assert float(value) < 1e-12
-    assert np.all(np.isfinite(np.asarray(grad)))
-
-
-def test_manipulability_gradient_matches_finite_differences(seven_arm):
-    rng = np.random.default_rng(5)
-    q = rng.uniform(-1, 1, seven_arm.n)
-    wts = jnp.asarray(rng.uniform(0.5, 1.5, 3))
-    _, grad = _manip_grad(seven_arm, jnp.asarray(q), wts)
-    d = rng.normal(size=seven_arm.n)
-    h = 1e-6
-    out = evaluate(seven_arm, np.stack([q + h * d, q - h * d]))
-    fd = (out["manip"][0] - out["manip"][1]) @ np.asarray(wts) / (2 * h)
-    assert abs(float(np.asarray(grad) @ d) - fd) < 1e-7 * max(1.0, abs(fd))
+def test_the_stretched_seven_joint_arm_is_singular_for_its_middle_finger(seven_arm):
+    out = evaluate(seven_arm, np.zeros((1, seven_arm.n)))
+    assert out["manip"][0][0] < 1e-12  # the 6 x 10 chain Jacobian has rank 3 there
+    assert evaluate(seven_arm, random_q(seven_arm, 1, seed=4))["manip"][0][0] > 1e-4
 
 
 # ----- every public function under jit, vmap, grad and float32 (TINY world) ----------------------
@@ -340,6 +322,14 @@ def test_every_kinematics_function_under_jit_and_vmap_matches_mujoco_c(tiny, tin
             sv = np.linalg.svd(ref["tip_jac"][0][rows], compute_uv=False)
             assert abs(out[key][i][0] - np.prod(sv)) < 1e-7 * np.prod(sv) + 1e-14, key
     assert out["manip"][2][0] < 1e-12  # the stretched configuration is singular
+
+
+def test_manipulability_gradient_is_finite_at_the_stretched_singular_arm(tiny_eval):
+    _, _, _, jac, out, _ = tiny_eval
+    keys = sorted(out)
+    for key in ("manip", "manip_pos"):  # 6 x 3 (sqrt det J^T J) and 2 x 3 (sqrt det J J^T)
+        assert out[key][2][0] < 1e-12
+        assert np.all(np.isfinite(jac[2][keys.index(key)]))
 
 
 def test_every_kinematics_function_has_gradients_that_match_finite_differences(tiny_eval):
