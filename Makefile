@@ -10,13 +10,16 @@ $(STAMP): pyproject.toml requirements-cpu.txt
 	$(BIN)/python -m pip install -q -c requirements-cpu.txt -e ".[dev]"
 	touch $(STAMP)
 
-.PHONY: install run test lint
+.PHONY: install run test test-all lint
 install: $(STAMP)
 
 run: $(STAMP)
-	$(BIN)/armhand demo --out runs/demo
+	$(BIN)/python -m armhand_jax.demo --out runs/demo
 
 test: $(STAMP)
+	$(BIN)/python -m pytest -q -m "not slow and not gpu"
+
+test-all: $(STAMP)
 	$(BIN)/python -m pytest -q
 
 lint: $(STAMP)
