@@ -40,7 +40,7 @@ _COMMANDS: dict[str, tuple[str, Callable, Callable]] = {}
 EXTERNAL_COMMANDS: dict[str, str] = {
     "demo": "armhand_jax.demo:main",
     "tune": "armhand_jax.tune.cli:main",
-    "validate": "armhand_jax.sim.validate_cli:main",
+    "validate": "armhand_jax.tune.cli:validate_main",
 }
 
 
