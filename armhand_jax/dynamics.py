@@ -366,7 +366,8 @@ def wrist_wrench(system: System, arm, q: Array, qd: Array, qdd: Array, palm_twis
       qpos_ref: (nq,) MuJoCo qpos for the coordinates outside q (pads are held there).
 
     Returns:
-      (6,) h_a = [force; moment about the palm origin o_a], world frame.
+      (6,) h_a = [force; moment about the palm origin o_a], world frame. Gravity is the
+      model's ``opt.gravity``.
     """
     a = _arm(system, arm)
     q, qpos_ref = _check_q(system, q, qpos_ref)

@@ -15,8 +15,9 @@ controller and simulator share one model; batch them with ``jax.vmap``. Conventi
   a joint that is not an ancestor of the frame is zero.
 - Outputs take the floating dtype of ``q`` (float32 or float64).
 
-A controller pays one ``mjx.kinematics`` per step with
-:func:`forward_kinematics`; the single-purpose functions wrap it.
+A controller pays one ``mjx.kinematics`` per step with :func:`forward_kinematics` (a jitted
+core, also fast when called eagerly); the single-purpose functions wrap it, and the per-arm and
+per-finger ones accept its result as ``kin=`` to reuse one pass.
 """
 
 from __future__ import annotations

@@ -291,6 +291,27 @@ def test_static_wrist_wrench_matches_mj_inverse_at_rest_and_the_hands_weight(
         [weight, np.cross(com - d.xpos[palm], weight)]), atol=1e-12)
 
 
+def test_coordinates_outside_q_are_held_at_qpos_ref(seven_arm):
+    # the thumb's passive pad (not in q) pushed out by 5 mm moves the hand's centre of mass
+    m = seven_arm.mj_model
+    pad = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, "t_pad")
+    qpos_ref = m.qpos0.copy()
+    qpos_ref[m.jnt_qposadr[pad]] = 0.005
+    q = random_state(seven_arm, 1, seed=9)[0][0]
+    got = np.asarray(D.wrist_wrench_static(seven_arm, "arm", jnp.asarray(q),
+                                           qpos_ref=jnp.asarray(qpos_ref)))
+    d = mujoco.MjData(m)
+    d.qpos[:] = qpos_ref
+    d.qpos[seven_arm.qpos_adr] = q
+    mujoco.mj_forward(m, d)
+    palm = seven_arm.arms[0].palm_body_id
+    weight = m.body_subtreemass[palm] * m.opt.gravity
+    ref = np.concatenate([weight, np.cross(d.subtree_com[palm] - d.xpos[palm], weight)])
+    np.testing.assert_allclose(got, ref, atol=1e-12)
+    at_rest = np.asarray(D.wrist_wrench_static(seven_arm, "arm", jnp.asarray(q)))
+    assert np.abs(got - at_rest).max() > 1e-6
+
+
 # ----- object dynamics (2.65) --------------------------------------------------------------------
 
 _object = jax.jit(jax.vmap(D.object_dynamics, in_axes=(None, None, 0, 0)))
