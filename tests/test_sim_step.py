@@ -99,11 +99,10 @@ def test_reverse_gradient_matches_central_differences_and_mjx_forward_mode(world
     ours = _loss_fn(sstep.step, mx, dx)
     theirs = _loss_fn(mjx.step, mx, dx)
     x0 = 0.05
-    g = float(fast_jit(jax.grad(ours))(x0))
-    f = fast_jit(jax.vmap(ours))
+    vg = fast_jit(jax.value_and_grad(ours))  # one compilation for the gradient and the FD
+    g = float(vg(x0)[1])
     eps = 1e-6
-    fp, fm = np.asarray(f(jnp.array([x0 + eps, x0 - eps])))
-    fd = (fp - fm) / (2 * eps)
+    fd = (float(vg(x0 + eps)[0]) - float(vg(x0 - eps)[0])) / (2 * eps)
     _, jvp = fast_jit(lambda x: jax.jvp(theirs, (x,), (1.0,)))(x0)
     assert abs(g) > 1e-3  # the loss really depends on the damping
     np.testing.assert_allclose(g, fd, rtol=1e-5)

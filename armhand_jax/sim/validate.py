@@ -121,7 +121,9 @@ def run_mujoco(engine: Engine, params, mj_model: mujoco.MjModel | None, qpos, qv
         tc = time.perf_counter()
         raw0 = sens.raw_from_mujoco(sm, m, d)
         due0 = {c: bool(v) for c, v in engine._outer_due(0).items()}
-        jax.block_until_ready(jt.control(params, state, raw0, held, key, jnp.int32(0), due0))
+        h1, s1, _, _ = jt.control(params, state, raw0, held, key, jnp.int32(0), due0)
+        # and once more on its own outputs (their avals may differ from init's: weak types)
+        jax.block_until_ready(jt.control(params, s1, raw0, h1, key, jnp.int32(0), due0))
         jax.block_until_ready(jt.truth(raw0, jnp.asarray(0.0)))
         if inner:
             jax.block_until_ready(jt.sense(raw0, held, key, jnp.int32(0), due0))
