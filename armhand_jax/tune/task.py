@@ -44,6 +44,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from armhand_jax.config import _plain
 from armhand_jax.errors import ConfigError, closest_first
 
 LOSS_TERMS = ("position", "orientation", "force", "grasp_cost", "effort")
@@ -108,14 +109,6 @@ def tune_settings(cfg) -> dict:
         if isinstance(out[k], bool) or not isinstance(out[k], int | float) or not out[k] > 0:
             raise ConfigError(f"tune.{k}: expected a positive number, got {out[k]!r}")
     return out
-
-
-def _plain(x):
-    if isinstance(x, Mapping):
-        return {k: _plain(v) for k, v in x.items()}
-    if isinstance(x, list | tuple):
-        return [_plain(v) for v in x]
-    return x
 
 
 def _fields(params) -> tuple[str, ...]:
