@@ -135,6 +135,7 @@ def test_mjx_engine_and_mujoco_c_path_agree_on_a_randomized_noisy_world(multi, p
                      N_PERIODS)
     one = jax.tree_util.tree_map(lambda x: np.asarray(x)[w], multi["log"])
     dev = compare(one, run.log)
+    print("pinch, randomized world 1, MJX vs MuJoCo C:", dev)
     assert dev["object_pos_max"] < 1e-6, dev
     assert dev["normal_force_rel_max"] < 1e-3, dev
     np.testing.assert_allclose(np.asarray(run.log.info["normal_force"]),
@@ -184,27 +185,34 @@ def test_randomize_scales_mass_and_inertia_together_and_is_reproducible(pinch):
 G_PERIODS = 30  # 30 ms at 1 ms
 
 
-def _grad_fn(pinch, checkpoint: bool):
+def _grad_fns(pinch):
+    """value_and_grad of the final box-height error: over a batch of two worlds with a shared
+    gain offset ``s`` (checkpointed periods), and over one world without checkpointing."""
     ctrl, params = control.make("pd_hold", pinch, None, {"kp": 3.0, "kd": 0.03})
-    eng = make_engine(pinch, ctrl, cfg=SimConfig(log_every=G_PERIODS, checkpoint=checkpoint))
     q0 = _qpos0(pinch)
     z0 = float(q0[BOX_Z])
 
+    def world_loss(eng, s, kr, key):
+        p = params._replace(kp_raw=kr + s)
+        carry, _ = eng.rollout(p, pinch.model, q0, None, key, 1)
+        return 1e4 * (carry.data.qpos[BOX_Z] - z0) ** 2, carry.diverged
+
+    eng_ck = make_engine(pinch, ctrl, cfg=SimConfig(log_every=G_PERIODS, checkpoint=True))
+    eng_plain = make_engine(pinch, ctrl, cfg=SimConfig(log_every=G_PERIODS, checkpoint=False))
+
     def batch_loss(s, kp_raw, keys):
-        def one(kr, key):
-            p = params._replace(kp_raw=kr + s)
-            carry, _ = eng.rollout(p, pinch.model, q0, None, key, 1)
-            return 1e4 * (carry.data.qpos[BOX_Z] - z0) ** 2, carry.diverged
-        L, div = jax.vmap(one)(kp_raw, keys)
+        L, div = jax.vmap(lambda kr, k: world_loss(eng_ck, s, kr, k))(kp_raw, keys)
         return jnp.sum(jnp.where(div, 0.0, L)), (L, div)
 
-    return params, fast_jit(jax.value_and_grad(batch_loss, argnums=(0, 1), has_aux=True))
+    f_ck = fast_jit(jax.value_and_grad(batch_loss, argnums=(0, 1), has_aux=True))
+    f_plain = fast_jit(jax.value_and_grad(lambda s, kr, k: world_loss(eng_plain, s, kr, k),
+                                          argnums=(0, 1), has_aux=True))
+    return params, f_ck, f_plain
 
 
 @pytest.fixture(scope="module")
 def grads(pinch):
-    params, f_ck = _grad_fn(pinch, checkpoint=True)
-    _, f_plain = _grad_fn(pinch, checkpoint=False)
+    params, f_ck, f_plain = _grad_fns(pinch)
     kp_raw = jnp.stack([params.kp_raw, raw_positive(jnp.full(4, 5.0))])
     return dict(params=params, f_ck=f_ck, f_plain=f_plain, kp_raw=kp_raw,
                 keys=world_keys(0, 2))
@@ -225,10 +233,12 @@ def test_rollout_gradient_wrt_a_gain_matches_central_differences(grads):
 
 
 def test_rollout_gradient_is_the_same_with_and_without_checkpointing(grads):
-    a = grads["f_ck"](0.0, grads["kp_raw"], grads["keys"])
-    b = grads["f_plain"](0.0, grads["kp_raw"], grads["keys"])
-    for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b), strict=True):
-        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-9, atol=1e-14)
+    """World 0 of the checkpointed batch against the same world without jax.checkpoint."""
+    (_, (L, _)), (_, g_kp) = grads["f_ck"](0.0, grads["kp_raw"], grads["keys"])
+    (L0, _), (g_s0, g_kp0) = grads["f_plain"](0.0, grads["kp_raw"][0], grads["keys"][0])
+    np.testing.assert_allclose(float(L0), float(L[0]), rtol=1e-12)
+    np.testing.assert_allclose(np.asarray(g_kp0), np.asarray(g_kp)[0], rtol=1e-9, atol=1e-14)
+    np.testing.assert_allclose(float(g_s0), float(np.sum(np.asarray(g_kp0))), rtol=1e-10)
 
 
 def test_no_nan_gradient_when_one_world_of_the_batch_diverges(grads):

@@ -1,6 +1,7 @@
 """The differentiable step against plain mjx.step (forward), finite differences and MJX's own
 forward-mode derivative (reverse), plus the divergence flag and the gradient guard."""
 
+import copy
 import importlib.metadata
 
 import jax
@@ -17,9 +18,10 @@ from armhand_jax.sim import step as sstep
 N_STEPS = 40
 
 
-@pytest.fixture(scope="module")
-def world():
-    m = mujoco.MjModel.from_xml_string(PINCH_XML)
+@pytest.fixture(scope="module", params=["elliptic", "pyramidal"])
+def world(request):
+    m = mujoco.MjModel.from_xml_string(PINCH_XML.replace('cone="elliptic"',
+                                                         f'cone="{request.param}"'))
     mx = mjx.put_model(m, impl="jax")
     d = mujoco.MjData(m)
     mujoco.mj_resetDataKeyframe(m, d, 0)
@@ -41,7 +43,7 @@ def _roll(step_fn):
 
 @pytest.fixture(scope="module")
 def rollouts():
-    return _roll(mjx.step), _roll(sstep.step)
+    return _roll(mjx.step), _roll(sstep.step)  # retraced per cone (static model fields)
 
 
 @pytest.mark.parametrize("tolerance", [None, 0.0])
@@ -64,7 +66,7 @@ def test_split_step_equals_mujoco_c_step_at_converged_solver(world):
     """step2(step1(d)) against mj_step of MuJoCo C (100 solver iterations in both, so both
     solve the same convex problem to round-off): qpos within 1e-9 after 40 steps."""
     m, mx, dx = world
-    m2 = mujoco.MjModel.from_xml_string(PINCH_XML)
+    m2 = copy.deepcopy(m)
     m2.opt.iterations, m2.opt.ls_iterations = 100, 50
     mx2 = mjx.put_model(m2, impl="jax")
     d = mujoco.MjData(m2)
@@ -94,8 +96,11 @@ def _loss_fn(step_fn, mx, dx, n=30):
 def test_reverse_gradient_matches_central_differences_and_mjx_forward_mode(world):
     """d(loss)/d(arm damping) through 30 contact steps: reverse mode through the fixed-count
     solver = central differences (eps 1e-6, float64) = forward mode through MJX's own
-    while_loop solver (an independent derivative of the unmodified step)."""
-    _, mx, dx = world
+    while_loop solver (an independent derivative of the unmodified step). With the elliptic
+    cone the contacts start without tangential force, where MJX's own linesearch has an
+    infinite derivative (its sqrt): reverse mode returned NaN before the port, and MJX's own
+    forward mode is NaN there, so the elliptic case is checked against the differences."""
+    m, mx, dx = world
     ours = _loss_fn(sstep.step, mx, dx)
     theirs = _loss_fn(mjx.step, mx, dx)
     x0 = 0.05
@@ -106,7 +111,10 @@ def test_reverse_gradient_matches_central_differences_and_mjx_forward_mode(world
     _, jvp = fast_jit(lambda x: jax.jvp(theirs, (x,), (1.0,)))(x0)
     assert abs(g) > 1e-3  # the loss really depends on the damping
     np.testing.assert_allclose(g, fd, rtol=1e-5)
-    np.testing.assert_allclose(g, float(jvp), rtol=1e-9)
+    if int(m.opt.cone) == int(mujoco.mjtCone.mjCONE_PYRAMIDAL):
+        np.testing.assert_allclose(g, float(jvp), rtol=1e-9)
+    else:  # MJX differentiates its sqrt at zero tangential force, even in forward mode
+        assert np.isnan(float(jvp))
 
 
 # ---------------------------------------------------------------------------------------------

@@ -23,7 +23,8 @@ def fast_jit(f, **kw):
 
 PINCH_XML = """
 <mujoco model="pinch">
-  <option timestep="0.001" gravity="0 0 -9.81" iterations="4" ls_iterations="8"/>
+  <option timestep="0.001" gravity="0 0 -9.81" iterations="4" ls_iterations="8"
+          cone="elliptic"/>
   <default>
     <joint damping="0.05"/>
     <geom contype="0" conaffinity="0" solref="0.004 1" solimp="0.95 0.99 0.001"/>

@@ -42,7 +42,14 @@ import mujoco
 from mujoco import mjx
 from mujoco.mjx._src import collision_driver, constraint, passive, sensor, smooth, solver, support
 from mujoco.mjx._src import forward as mjx_forward
-from mujoco.mjx._src.types import DataJAX, DisableBit, IntegratorType, OptionJAX, SolverType
+from mujoco.mjx._src.types import (
+    ConeType,
+    DataJAX,
+    DisableBit,
+    IntegratorType,
+    OptionJAX,
+    SolverType,
+)
 
 from armhand_jax.errors import InputError
 
@@ -67,7 +74,249 @@ MJX_VERSION = _check_mjx_version()
 
 
 # ----------------------------------------------------------------------------------------------
-# Constraint solver with a fixed iteration count
+# Linesearch and constraint solver with a fixed iteration count
+# ----------------------------------------------------------------------------------------------
+def _ls_point(
+        m: mjx.Model,
+        d: mjx.Data,
+        ctx: solver.Context,
+        alpha: jax.Array,
+        jv: jax.Array,
+        quad: jax.Array,
+        quad_gauss: jax.Array,
+        uu: jax.Array,
+        v0: jax.Array,
+        uv: jax.Array,
+        vv: jax.Array,
+) -> solver._LSPoint:
+    """MJX's ``solver._LSPoint.create`` (mujoco-mjx 3.17.0), ported with one change marked
+    CHANGED: the tangential force norm of the elliptic cone is gradient-safe at zero."""
+    # roughly corresponds to CGEval in mujoco/src/engine/engine_solver.c
+    if not isinstance(m._impl, mjx_forward.ModelJAX) or not isinstance(d._impl, DataJAX):
+        raise ValueError('LSPoint requires JAX backend implementation.')
+
+    cost, deriv_0, deriv_1 = 0.0, 0.0, 0.0
+    quad_total = quad_gauss
+    x = ctx.Jaref + alpha * jv
+    active = (x < 0).at[: d._impl.ne + d._impl.nf].set(True)
+
+    dof_fl, ten_fl = m._impl.dof_hasfrictionloss, m._impl.tendon_hasfrictionloss
+    if (dof_fl.any() or ten_fl.any()) and not (
+            m.opt.disableflags & DisableBit.FRICTIONLOSS
+    ):
+        f = d._impl.efc_frictionloss
+        r = 1.0 / (d._impl.efc_D + (d._impl.efc_D == 0.0) * mujoco.mjMINVAL)
+        rf, z = r * f, jnp.zeros_like(f)
+        linear_neg = (x <= -rf)[:, None]
+        linear_pos = (x >= rf)[:, None]
+        qf = linear_neg * jnp.array([f * (-0.5 * rf - ctx.Jaref), -f * jv, z]).T
+        qf += linear_pos * jnp.array([f * (-0.5 * rf + ctx.Jaref), f * jv, z]).T
+        quad = jnp.where((linear_neg | linear_pos) & (f[:, None] > 0), qf, quad)
+
+    if m.opt.cone == ConeType.ELLIPTIC:
+        mu, u0 = ctx.fri[:, 0], ctx.u[:, 0]
+        n = u0 + alpha * v0
+        tsqr = uu + alpha * (2 * uv + alpha * vv)
+        # CHANGED from MJX: sqrt has an infinite derivative at 0 (no tangential force), which
+        # the reverse pass turns into NaN; the double where keeps value and gradient finite.
+        pos = tsqr > 0
+        t = jnp.where(pos, jnp.sqrt(jnp.where(pos, tsqr, 1.0)), 0.0)  # tangential force
+
+        bottom_zone = ((tsqr <= 0) & (n < 0)) | ((tsqr > 0) & ((mu * n + t) <= 0))
+        middle_zone = (tsqr > 0) & (n < (mu * t)) & ((mu * n + t) > 0)
+
+        # quadratic cost for equality, friction, limits, frictionless contacts
+        dim1 = d._impl.contact.efc_address[d._impl.contact.dim == 1]
+        nefl = d._impl.ne + d._impl.nf + d._impl.nl
+        active = active.at[nefl:].set(False).at[dim1].set(active[dim1])
+        quad_efld = jax.vmap(jnp.multiply)(quad, active)
+        quad_total += jnp.sum(quad_efld, axis=0)
+        # elliptic bottom zone: quadratic cost
+        efc_elliptic = d._impl.contact.efc_address[d._impl.contact.dim > 1]
+        quad_c = jax.vmap(jnp.multiply)(quad[efc_elliptic], bottom_zone)
+        quad_total += jnp.sum(quad_c, axis=0)
+        # elliptic middle zone
+        t += (t == 0) * mujoco.mjMINVAL
+        tsqr += (tsqr == 0) * mujoco.mjMINVAL
+        n1 = v0
+        t1 = (uv + alpha * vv) / t
+        t2 = vv / t - (uv + alpha * vv) * t1 / tsqr
+        dm = ctx.dm * middle_zone
+        nmt = n - mu * t
+        cost = 0.5 * jnp.sum(dm * jnp.square(nmt))
+        deriv_0 = jnp.sum(dm * nmt * (n1 - mu * t1))
+        deriv_1 = jnp.sum(dm * (jnp.square(n1 - mu * t1) - nmt * mu * t2))
+    elif m.opt.cone == ConeType.PYRAMIDAL:
+        quad = jax.vmap(jnp.multiply)(quad, active)  # only active
+        quad_total += jnp.sum(quad, axis=0)
+    else:
+        raise NotImplementedError(f'unsupported cone type: {m.opt.cone}')
+
+    alpha_sq = alpha * alpha
+    cost += alpha_sq * quad_total[2] + alpha * quad_total[1] + quad_total[0]
+    deriv_0 += 2 * alpha * quad_total[2] + quad_total[1]
+    deriv_1 += 2 * quad_total[2] + (quad_total[2] == 0) * mujoco.mjMINVAL
+
+    return solver._LSPoint(alpha=alpha, cost=cost, deriv_0=deriv_0, deriv_1=deriv_1)
+
+
+def _linesearch(m: mjx.Model, d: mjx.Data, ctx: solver.Context) -> solver.Context:
+    """MJX's zoom linesearch (``solver._linesearch`` of mujoco-mjx 3.17.0), ported with one
+    change marked CHANGED below: its acceptance tolerance is excluded from differentiation.
+
+    Args:
+        m: model defining search options and other needed terms
+        d: data with inertia matrix and other needed terms
+        ctx: current solver context
+
+    Returns:
+        updated context with new qacc, Ma, Jaref
+    """
+    if (
+            not isinstance(m._impl, mjx_forward.ModelJAX)
+            or not isinstance(d._impl, DataJAX)
+            or not isinstance(m.opt._impl, OptionJAX)
+    ):
+        raise ValueError('_lineasearch requires JAX backend implementation.')
+
+    smag = solver.math.norm(ctx.search) * solver._trace_m(m, d)
+    gtol = m.opt.tolerance * m.opt.ls_tolerance * smag
+
+    # compute Mv, Jv
+    mv = support.mul_m(m, d, ctx.search)
+    jv = d._impl.efc_J @ ctx.search
+
+    # prepare quadratics
+    quad_gauss = jnp.stack((
+            ctx.gauss,
+            jnp.dot(ctx.search, ctx.Ma) - jnp.dot(ctx.search, d.qfrc_smooth),
+            0.5 * jnp.dot(ctx.search, mv),
+    ))
+    quad = jnp.stack((0.5 * ctx.Jaref * ctx.Jaref, jv * ctx.Jaref, 0.5 * jv * jv))
+    quad = (quad * d._impl.efc_D).T
+    uu, v0, uv, vv = 0.0, 0.0, 0.0, 0.0
+    if m.opt.cone == ConeType.ELLIPTIC:
+        mask = d._impl.contact.dim > 1
+        # complete vector quadratic (for bottom zone)
+        efc_con, efc_fri = [], []
+        for condim, addr in zip(
+                d._impl.contact.dim[mask], d._impl.contact.efc_address[mask], strict=True
+        ):
+            efc_con.extend([addr] * (condim - 1))
+            efc_fri.extend(range(addr + 1, addr + condim))
+        quad = quad.at[jnp.array(efc_con)].add(quad[jnp.array(efc_fri)])
+
+        # rescale to make primal cone circular
+        # to prevent out of range append zeros to jv
+        jv_fn = jax.vmap(
+                lambda x: jax.lax.dynamic_slice(
+                        jnp.concatenate((jv, jnp.zeros(3))), (x,), (6,)
+                )
+        )
+        efc_elliptic = d._impl.contact.efc_address[mask]
+        v = jv_fn(efc_elliptic) * ctx.fri
+        uu = jnp.sum(ctx.u[:, 1:] * ctx.u[:, 1:], axis=1)
+        v0 = v[:, 0]
+        uv = jnp.sum(ctx.u[:, 1:] * v[:, 1:], axis=1)
+        vv = jnp.sum(v[:, 1:] * v[:, 1:], axis=1)
+
+    point_fn = lambda a: _ls_point(m, d, ctx, a, jv, quad, quad_gauss, uu, v0, uv, vv)
+    # initialize interval
+    p0 = point_fn(jnp.array(0.0))
+
+    # set acceptance tolerance to avoid exceeding gtol in f32: Cauchy-Schwarz
+    # bound on the derivative magnitude of the active constraint rows at alpha = 0
+    # CHANGED from MJX: the acceptance tolerance is a threshold, not a quantity to
+    # differentiate; with no active constraint row rows_0 * rows_2 = 0 and the reverse pass
+    # of MJX's sqrt sends 0 * inf = NaN into every gradient (planar world at its keyframe).
+    sg = jax.lax.stop_gradient
+    rows_0 = sg(jnp.maximum(p0.cost - quad_gauss[0], 0.0))
+    rows_2 = sg(jnp.maximum(0.5 * p0.deriv_1 - quad_gauss[2], 0.0))
+    dmag = 2.0 * jnp.sqrt(rows_0 * rows_2) + jnp.abs(sg(quad_gauss[1]))
+    gtol_accept = sg(jnp.maximum(gtol, 8 * jnp.finfo(dmag.dtype).eps * dmag))
+
+    def cond(ctx: solver._LSContext) -> jax.Array:
+        done = ctx.ls_iter >= m.opt.ls_iterations
+        done |= ~ctx.swap  # if we did not adjust the interval
+        done |= (jnp.abs(ctx.lo.deriv_0) < gtol_accept) & (ctx.lo.cost < p0.cost)
+        done |= (jnp.abs(ctx.hi.deriv_0) < gtol_accept) & (ctx.hi.cost < p0.cost)
+
+        return ~done
+
+    def body(ctx: solver._LSContext) -> solver._LSContext:
+        # always compute new bracket boundaries and a midpoint
+        lo, hi = ctx.lo, ctx.hi
+        lo_next = point_fn(lo.alpha - lo.deriv_0 / lo.deriv_1)
+        hi_next = point_fn(hi.alpha - hi.deriv_0 / hi.deriv_1)
+        mid = point_fn(0.5 * (lo.alpha + hi.alpha))
+
+        # swap lo/hi if the derivative points to a narrower bracket width
+        in_bracket = lambda x, y: ((x < y) & (y < 0) | (x > y) & (y > 0))
+        swap_lo_next = in_bracket(lo.deriv_0, lo_next.deriv_0)
+        lo = jax.tree_util.tree_map(
+                lambda x, y: jnp.where(swap_lo_next, y, x), lo, lo_next
+        )
+        swap_lo_mid = in_bracket(lo.deriv_0, mid.deriv_0)
+        lo = jax.tree_util.tree_map(
+                lambda x, y: jnp.where(swap_lo_mid, y, x), lo, mid
+        )
+        swap_lo_hi_next = in_bracket(lo.deriv_0, hi_next.deriv_0)
+        lo = jax.tree_util.tree_map(
+                lambda x, y: jnp.where(swap_lo_hi_next, y, x), lo, hi_next
+        )
+        # also accept a Newton step that crosses the minimizer from an undershooting
+        # hi, turning the one-sided search into an opposite-sign bracket
+        swap_hi_next = in_bracket(hi.deriv_0, hi_next.deriv_0) | (
+                (hi.deriv_0 < 0) & (hi_next.deriv_0 > 0)
+        )
+        hi = jax.tree_util.tree_map(
+                lambda x, y: jnp.where(swap_hi_next, y, x), hi, hi_next
+        )
+        swap_hi_mid = in_bracket(hi.deriv_0, mid.deriv_0)
+        hi = jax.tree_util.tree_map(
+                lambda x, y: jnp.where(swap_hi_mid, y, x), hi, mid
+        )
+        swap_hi_lo_next = in_bracket(hi.deriv_0, lo_next.deriv_0)
+        hi = jax.tree_util.tree_map(
+                lambda x, y: jnp.where(swap_hi_lo_next, y, x), hi, lo_next
+        )
+        swap = swap_lo_next | swap_lo_mid | swap_lo_hi_next
+        swap = swap | swap_hi_next | swap_hi_mid | swap_hi_lo_next
+
+        # accept the lowest-cost converged candidate regardless of derivative sign
+        cand = jax.tree_util.tree_map(lambda *x: jnp.stack(x), lo_next, hi_next, mid)
+        converged = (jnp.abs(cand.deriv_0) < gtol_accept) & (cand.cost < p0.cost)
+        best = jnp.argmin(jnp.where(converged, cand.cost, jnp.inf))
+        best = jax.tree_util.tree_map(lambda x: x[best], cand)
+        done = converged.any()
+        lo = jax.tree_util.tree_map(lambda x, y: jnp.where(done, y, x), lo, best)
+        hi = jax.tree_util.tree_map(lambda x, y: jnp.where(done, y, x), hi, best)
+        swap = swap & ~done
+
+        ctx = ctx.replace(lo=lo, hi=hi, swap=swap, ls_iter=ctx.ls_iter + 1)
+
+        return ctx
+
+    lo = point_fn(p0.alpha - p0.deriv_0 / p0.deriv_1)
+    lesser_fn = lambda x, y: jnp.where(lo.deriv_0 < p0.deriv_0, x, y)
+    hi = jax.tree_util.tree_map(lesser_fn, p0, lo)
+    lo = jax.tree_util.tree_map(lesser_fn, lo, p0)
+    ls_ctx = solver._LSContext(lo=lo, hi=hi, swap=jnp.array(True), ls_iter=0)
+    ls_ctx = solver._while_loop_scan(cond, body, ls_ctx, m.opt.ls_iterations)
+
+    # move to new solution if improved
+    lo, hi = ls_ctx.lo, ls_ctx.hi
+    improved = (lo.cost < p0.cost) | (hi.cost < p0.cost)
+    alpha = jnp.where(lo.cost < hi.cost, lo.alpha, hi.alpha)
+    qacc = ctx.qacc + improved * ctx.search * alpha
+    ma = ctx.Ma + improved * mv * alpha
+    jaref = ctx.Jaref + improved * jv * alpha
+
+    ctx = ctx.replace(qacc=qacc, Ma=ma, Jaref=jaref)
+
+    return ctx
+
+
 # ----------------------------------------------------------------------------------------------
 def solve(m: mjx.Model, d: mjx.Data, iterations: int | None = None) -> mjx.Data:
     """MJX's primal Newton/CG constraint solve with at most ``iterations`` iterations run as a
@@ -90,7 +339,7 @@ def solve(m: mjx.Model, d: mjx.Data, iterations: int | None = None) -> mjx.Data:
         return ~done
 
     def body(ctx: solver.Context) -> solver.Context:
-        ctx = solver._linesearch(m, d, ctx)
+        ctx = _linesearch(m, d, ctx)
         ctx = solver._update_constraint(m, d, ctx)
         ctx = solver._update_gradient(m, d, ctx)
         # Newton only (CG rejected above): search along the preconditioned gradient.
@@ -186,7 +435,8 @@ def step(m: mjx.Model, d: mjx.Data, iterations: int | None = None) -> mjx.Data:
 
 # Names of the MJX internals this module calls (checked to exist at import time so that an
 # MJX upgrade that moves them fails loudly here, not deep inside a trace).
-_INTERNALS = (solver.Context, solver._linesearch, solver._update_constraint,
+_INTERNALS = (solver.Context, solver._LSPoint, solver._LSContext, solver._trace_m,
+              solver.math, solver._update_constraint,
               solver._update_gradient, solver._rescale, solver._while_loop_scan,
               mjx_forward.fwd_position, mjx_forward.fwd_velocity, mjx_forward.fwd_actuation,
               mjx_forward.fwd_acceleration, mjx_forward.euler, mjx_forward.implicit,
