@@ -33,7 +33,7 @@ def runs(tmp_path_factory):
 def _log(traj, w=0):
     return Log(t=traj["t"], q=traj["q"][w], qd=traj["qd"][w], object_pos=traj["object_pos"][w],
                object_quat=traj["object_quat"][w], object_vel=traj["object_vel"][w],
-               normal_force=traj["normal_force"][w], tau=traj["tau"][w],
+               normal_force=traj["normal_force"][w], tau=traj["tau"][w], ctrl=traj["ctrl"][w],
                diverged=traj["diverged"][w], info={})
 
 

@@ -69,7 +69,8 @@ class Log(NamedTuple):
     object_quat: Array    # (4,) world, [w, x, y, z]
     object_vel: Array     # (6,) [linear; angular], world
     normal_force: Array   # (N,) k * dl of the pads, N
-    tau: Array            # (n,) command issued at t
+    tau: Array            # (n,) joint torques commanded at t
+    ctrl: Array           # (nu,) actuator controls commanded at t
     diverged: Array       # () bool
     info: dict            # the controller's info at t
 
@@ -85,6 +86,11 @@ class SimConfig:
       checkpoint: ``jax.checkpoint`` each control period.
       guard: cut the gradient of diverged worlds (custom VJP).
       limits: divergence thresholds.
+      unroll_substeps: unroll factor of the physics-substep loop; ``None``: fully unrolled
+        up to 4 substeps, a loop beyond. Three nested XLA loops (log records, control
+        periods, substeps) made XLA's CPU compiler need 4.1 GB for a 9-dof test world and
+        more than 12 GB for the chapter 5 world (two substeps), against 1.1 GB with the
+        substeps unrolled.
     """
 
     log_every: int = 1
@@ -92,6 +98,12 @@ class SimConfig:
     checkpoint: bool = True
     guard: bool = True
     limits: sstep.DivergenceLimits = sstep.DivergenceLimits()
+    unroll_substeps: int | None = None
+
+    def substep_unroll(self, substeps: int) -> int:
+        if self.unroll_substeps is not None:
+            return max(1, int(self.unroll_substeps))
+        return substeps if substeps <= 4 else 1
 
 
 # (t, raw) -> (nbody, 6) xfrc_applied [force; torque] (world frame, at each body's CoM);
@@ -159,7 +171,7 @@ class Engine:
 
     def period(self, params, model: mjx.Model, carry: Carry, tick) -> tuple[Carry, tuple]:
         """One control period of one world starting at physics step ``tick``; returns the new
-        carry (not yet masked) and ``(tau, info)`` of the command issued."""
+        carry (not yet masked) and ``(command, info)`` issued."""
         sm, S, dt = self.sensors, self.substeps, self.dt
         t = tick * dt
         raw = sens.raw_from_mjx(sm, model, carry.data)
@@ -182,10 +194,11 @@ class Engine:
                 h = sens.sense(sm, r, h, carry.key, tn, dt, due)
             return (d, h), None
 
-        (d, held), _ = jax.lax.scan(sub, (carry.data, held), jnp.arange(S, dtype=jnp.int32))
+        (d, held), _ = jax.lax.scan(sub, (carry.data, held), jnp.arange(S, dtype=jnp.int32),
+                                    unroll=self.cfg.substep_unroll(S))
         new = Carry(data=d, ctrl_state=st, held=held, command=cmd, key=carry.key,
                     diverged=carry.diverged)
-        return new, (cmd.tau, info)
+        return new, (cmd, info)
 
     def _flag(self, carry_in: Carry, out: Carry) -> Array:
         finite = jnp.all(jnp.isfinite(out.command.tau)) & jnp.all(jnp.isfinite(out.command.ctrl))
@@ -204,21 +217,22 @@ class Engine:
         f = sstep.guarded(fn) if self.cfg.guard else fn
         if self.cfg.checkpoint:
             f = jax.checkpoint(f)
-        (out, (tau, info)), flag = f(params, model, carry, tick)
+        (out, (cmd, info)), flag = f(params, model, carry, tick)
         sel = lambda a, b: jnp.where(flag, a, b)
         new = jax.tree_util.tree_map(sel, carry._replace(diverged=flag),
                                      out._replace(diverged=flag))
-        tau = jnp.where(flag, carry.command.tau, tau)
+        cmd = jax.tree_util.tree_map(lambda a, b: jnp.where(flag, a, b), carry.command, cmd)
         info = jax.tree_util.tree_map(lambda x: jnp.where(flag, jnp.zeros_like(x), x), info)
-        return new, (tau, info)
+        return new, (cmd, info)
 
-    def record(self, model, carry: Carry, tick, tau=None, info=None) -> Log:
+    def record(self, model, carry: Carry, tick, cmd: Command | None = None, info=None) -> Log:
         """The log record (plant truth) of a carry at physics step ``tick``."""
         raw = sens.raw_from_mjx(self.sensors, model, carry.data)
         o = sens.truth(self.sensors, raw, tick * self.dt)
         return Log(t=o.t, q=o.q, qd=o.qd, object_pos=o.object_pos, object_quat=o.object_quat,
                    object_vel=o.object_vel, normal_force=o.normal_force,
-                   tau=carry.command.tau if tau is None else tau, diverged=carry.diverged,
+                   tau=(carry.command if cmd is None else cmd).tau,
+                   ctrl=(carry.command if cmd is None else cmd).ctrl, diverged=carry.diverged,
                    info={} if info is None else info)
 
     def run(self, params, model: mjx.Model, carry: Carry, tick0, n_logs: int
@@ -235,9 +249,10 @@ class Engine:
             def per(c2, k):
                 return self.masked_period(params, model, c2, ts + k * S)
 
-            c_new, (taus, infos) = jax.lax.scan(per, c, jnp.arange(L, dtype=jnp.int32))
+            c_new, (cmds, infos) = jax.lax.scan(per, c, jnp.arange(L, dtype=jnp.int32))
             first = lambda x: x[0]
-            rec = self.record(model, c, ts, taus[0], jax.tree_util.tree_map(first, infos))
+            rec = self.record(model, c, ts, jax.tree_util.tree_map(first, cmds),
+                              jax.tree_util.tree_map(first, infos))
             return c_new, rec
 
         return jax.lax.scan(interval, carry, jnp.arange(n_logs, dtype=jnp.int32))

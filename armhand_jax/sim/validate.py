@@ -131,6 +131,7 @@ def run_mujoco(engine: Engine, params, mj_model: mujoco.MjModel | None, qpos, qv
         recs: list[dict] = []
         diverged = False
         tau_last = np.zeros(engine.system.n)
+        ctrl_last = np.zeros(m.nu)
         tick = 0
         t0 = time.perf_counter()
         for _i in range(n_logs):
@@ -141,8 +142,8 @@ def run_mujoco(engine: Engine, params, mj_model: mujoco.MjModel | None, qpos, qv
                     due = {c: bool(v) for c, v in due.items()}
                     held, state, cmd, info = jt.control(params, state, raw, held, key,
                                                          jnp.int32(tick), due)
-                    tau = np.asarray(cmd.tau)
-                    if not np.all(np.isfinite(tau)):
+                    tau, ctrl = np.asarray(cmd.tau), np.asarray(cmd.ctrl)
+                    if not (np.all(np.isfinite(tau)) and np.all(np.isfinite(ctrl))):
                         diverged = True
                 if k == 0:
                     o = jt.truth(sens.raw_from_mujoco(sm, m, d), jnp.asarray(tick * dt))
@@ -151,16 +152,18 @@ def run_mujoco(engine: Engine, params, mj_model: mujoco.MjModel | None, qpos, qv
                                      object_quat=np.asarray(o.object_quat),
                                      object_vel=np.asarray(o.object_vel),
                                      normal_force=np.asarray(o.normal_force),
-                                     tau=tau if not diverged else tau_last, diverged=diverged,
+                                     tau=tau if not diverged else tau_last,
+                                     ctrl=ctrl if not diverged else ctrl_last,
+                                     diverged=diverged,
                                      info=jax.tree_util.tree_map(np.asarray, info)))
                 if diverged:
                     tick += S
                     continue
-                tau_last = tau
+                tau_last, ctrl_last = tau, ctrl
                 d.qfrc_applied[:] = 0.0
                 d.qfrc_applied[dof] += tau
                 if m.nu:
-                    d.ctrl[:] = np.asarray(cmd.ctrl)
+                    d.ctrl[:] = ctrl
                 for j in range(S):
                     if engine.disturbance is not None:
                         d.xfrc_applied[:] = np.asarray(jt.disturb(
