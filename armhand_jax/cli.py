@@ -7,8 +7,10 @@
 ``simulate`` runs the config's world under its controller for N worlds (randomized when the
 config's ``randomize.enabled``) and writes ``DIR/metrics.json`` (per-world values and a
 ``summary``), ``DIR/trajectory.npz`` (``t``, ``object_pos``, ``object_quat``, ``q``, ``qd``,
-``normal_force``, ``tau``, ``diverged``; worlds first) and PNG plots. ``export-xml`` writes the
-world's MJCF (with its grasp keyframe) for MuJoCo's viewer.
+``normal_force``, ``tau``, ``ctrl``, ``diverged`` and the controller's info as ``info.<key>``;
+worlds first) and PNG plots. A config whose ``task.case`` has an evaluator in
+:mod:`armhand_jax.cases` gets that case study's metrics and figures too.
+``export-xml`` writes the world's MJCF (with its grasp keyframe) for MuJoCo's viewer.
 
 Subcommands live in a registry: :func:`register_command` adds one in code, and
 ``EXTERNAL_COMMANDS`` maps names to ``module:function`` entry points that take the remaining
@@ -180,8 +182,21 @@ def _log_dict(log, n_records: int) -> dict:
     """Batched log (worlds, records, ...) -> plain arrays cut to ``n_records`` records."""
     out = {k: np.asarray(getattr(log, k))[:, :n_records]
            for k in ("q", "qd", "object_pos", "object_quat", "object_vel", "normal_force", "tau",
-                     "diverged")}
+                     "ctrl", "diverged")}
     out["t"] = np.asarray(log.t)[0, :n_records]
+    for k, v in _flat_info(log.info).items():
+        out[f"info.{k}"] = np.asarray(v)[:, :n_records]
+    return out
+
+
+def _flat_info(info, prefix: str = "") -> dict:
+    """The controller's (nested) info dict flattened to ``a.b`` keys."""
+    out = {}
+    for k, v in (info or {}).items():
+        if isinstance(v, dict):
+            out.update(_flat_info(v, f"{prefix}{k}."))
+        elif v is not None:
+            out[f"{prefix}{k}"] = v
     return out
 
 
@@ -264,6 +279,15 @@ def _run_simulate(args) -> int:
 
     nf = traj["normal_force"].shape[-1]
     per_world = [_world_metrics(traj, w, nf) for w in range(W)]
+    from armhand_jax import cases
+
+    case_eval = cases.evaluator(cfg)
+    case_summary = {}
+    if case_eval is not None:
+        extra = case_eval.evaluate(cfg, traj, st)
+        for pw, ex in zip(per_world, extra.get("worlds", [{}] * W), strict=True):
+            pw.update(ex)
+        case_summary = extra.get("summary", {})
     metrics = {
         "config": os.path.abspath(args.config),
         "overrides": list(args.overrides),
@@ -282,11 +306,14 @@ def _run_simulate(args) -> int:
         "x64": bool(jax.config.jax_enable_x64),
         "timing": timing,
         "worlds": per_world,
-        "summary": _summary(per_world),
+        "case": cases.case_of(cfg),
+        "summary": {**_summary(per_world), **case_summary},
     }
     with open(os.path.join(out, "metrics.json"), "w") as f:
         json.dump(metrics, f, indent=2)
     plots = _plots(out, traj, st.world) if bool(cfg.output.plots) else []
+    if plots and case_eval is not None and hasattr(case_eval, "plots"):
+        plots += case_eval.plots(out, cfg, traj, st)
     s = metrics["summary"]
     print(f"{W} world(s), {metrics['duration_s']:.3f} s on {args.engine}: "
           f"{s['n_diverged']} diverged, object drift max "

@@ -45,6 +45,21 @@ def test_simulate_on_mujoco_writes_metrics_trajectory_and_plots(tmp_path):
         assert (tmp_path / png).stat().st_size > 1000
 
 
+def test_pd_hold_at_the_initial_grasp_commands_the_worlds_holding_controls(tmp_path):
+    """Noise off, t = 0: q = q0, so the PD terms vanish and the command is the keyframe's
+    static controls ctrl0 that the world builder computed (gravity and contact reaction)."""
+    from armhand_jax import worlds
+    from armhand_jax.config import load_config
+
+    assert _simulate(tmp_path, "--duration", "0.005", "--set", "sensors.noise=false",
+                     "--set", "output.plots=false", "--x64") == 0
+    traj = np.load(tmp_path / "trajectory.npz")
+    cfg = load_config(REGRASP)
+    w = worlds.build(cfg.world, cfg.sim)
+    np.testing.assert_allclose(traj["ctrl"][0, 0], np.asarray(w.ctrl0), rtol=1e-9, atol=1e-12)
+    np.testing.assert_array_equal(traj["tau"][0, 0], 0.0)  # all through the motors
+
+
 def test_same_seed_gives_the_same_trajectory_file_contents(tmp_path):
     a, b = tmp_path / "a", tmp_path / "b"
     for d in (a, b):
