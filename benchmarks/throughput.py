@@ -316,6 +316,12 @@ def main(argv=None) -> dict:
     import mujoco
 
     res["mujoco"] = mujoco.__version__
+
+    def save():  # after every section, so a run cut short keeps what it measured
+        if a.json:
+            with open(a.json, "w") as f:
+                json.dump(res, f, indent=2)
+
     for config in configs:
         name = os.path.splitext(os.path.basename(config))[0]
         st = _setup(config)
@@ -326,27 +332,32 @@ def main(argv=None) -> dict:
             r["mjx"] = [bench_mjx(st, b, periods, a.repeats) for b in batches]
             _table(f"{name}: closed loop, MJX ({res['device']})", r["mjx"],
                    ["batch", "compile_s", "run_s", "world_steps_per_s", "diverged"])
+            save()
         if "physics" not in a.skip:
             steps = periods * st.engine.substeps
             r["physics"] = [bench_physics(st, b, steps, a.repeats) for b in batches]
             _table(f"{name}: plain physics", r["physics"],
                    ["batch", "compile_s", "mjx_world_steps_per_s", "cpu_steps_per_s"])
+            save()
         if "cpu" not in a.skip:
             r["cpu"] = bench_cpu(st, config, (), periods * (5 if not q else 1), workers,
                                  a.worlds_per_worker)
             _table(f"{name}: closed loop, CPU MuJoCo + same controller", [r["cpu"]],
                    ["single_thread_world_steps_per_s", "workers", "pool_world_steps_per_s"])
+            save()
         if "grad" not in a.skip:
             r["grad"] = [bench_grad(st, b, gsec, a.repeats) for b in gbatch]
             _table(f"{name}: gradient of a {gsec} s rollout", r["grad"],
                    ["batch", "compile_s", "grad_s", "finite", "peak_bytes_per_world",
                     "temp_bytes_per_world"])
+            save()
         if "iterations" not in a.skip:
             r["iterations"] = bench_iterations(config, iters, max(batches), periods, a.repeats,
                                                agree)
             _table(f"{name}: solver iterations (batch {max(batches)})", r["iterations"],
                    ["iterations", "world_steps_per_s", "object_pos_dev_m",
                     "normal_force_rel_dev", "mjx_diverged"])
+            save()
         if "mjx" in r and "cpu" in r:
             best = max(x["world_steps_per_s"] for x in r["mjx"])
             r["ratio_mjx_best_over_cpu_pool"] = best / r["cpu"].get(
@@ -357,9 +368,8 @@ def main(argv=None) -> dict:
             cores = workers if workers > 1 else 1
             r["ratio_physics_mjx_best_over_cpu_all_cores"] = best / (
                 r["physics"][0]["cpu_steps_per_s"] * cores)
+    save()
     if a.json:
-        with open(a.json, "w") as f:
-            json.dump(res, f, indent=2)
         print(f"\nwrote {a.json}")
     return res
 
