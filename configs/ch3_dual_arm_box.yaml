@@ -2,8 +2,8 @@
 # cardboard box. Tips 1 and 2 (hand 1) hold the box on one line; tips 3 and 4 (hand 2) touch it
 # "in arbitrary way" and slide, under the task-priority planner (3.20) and the parallel
 # force/pose controller (3.21), to the positions symmetric to tips 1 and 2 about the box centre.
-# Runnable now with pd_hold; the thesis controller and its parameters are recorded under
-# thesis_controller for issue 6.
+# Run with `armhand simulate configs/ch3_dual_arm_box.yaml --engine mujoco` (or mjx); the
+# case evaluator (task.case, armhand_jax.cases.ch3) adds the quantities of Figs. 3.3-3.7.
 world:
   name: planar
   object: box
@@ -20,37 +20,63 @@ world:
       normal_force: [2.0, 2.0, 0.2, 0.2]   # 3.2.4: 2, -2, 0.2, -0.2 N (signs: opposite sides)
     pad: {stiffness: 1000.0, damping: 20.0, rest_length: 0.0245}   # 3.2.4
 sim:
-  timestep: 0.0002      # 3.2.4: Runge-Kutta, 0.2 ms (here semi-implicit Euler at the same step)
+  # 3.2.4: Runge-Kutta at 0.2 ms. Here semi-implicit Euler at 0.1 ms with the controller every
+  # step: K_P = 2e5 on the light fingertips needs omega T < 2, which 0.2 ms (or a 1 kHz
+  # controller) breaks (the run diverges within 10 ms).
+  timestep: 0.0001
   iterations: 8         # the light sliding contacts (0.07-0.3 N) need 8 Newton iterations
   ls_iterations: 16
   duration: 4.0         # 3.2.4
-  substeps: 5           # control at 1 kHz
+  substeps: 1           # the controller (3.21) at 10 kHz; the planner's plan at 1 kHz (plan_dt)
   seed: 0
 sensors:
   noise: false          # 3.2 adds no sensor noise
 nominal:
   enabled: false        # 3.2 states no model mismatch
-controller: pd_hold
-thesis_controller:
-  name: task_priority_parallel_force   # issue 6: planner (3.20) + controller (3.21)
-  planner:
-    K_o: 450.0                          # K_o = 450 I_12 (object pose error)
-    W: [4, 4, 1, 1, 1, 1, 1, 4, 4, 1, 1, 1, 1, 1]   # diag(4 4 e_5 4 4 e_5) in q order (arms 4)
-    tasks:
-      symmetric_grasp: {gain: 30.0, xi_threshold: [0.0, 0.0]}        # k_t1 (3.38)
-      manipulability:                                                   # (3.41)-(3.42)
-        gain: 180.0                                                     # K_t3 = 180 I_4
-        w_desired: [1.80, 1.30, 1.80, 1.30]
-        w_threshold: [0.0, 0.0, 0.0, 0.0]
-      unit_frictionless: {gain: 73.5}                                   # K_t2 = 73.5 I_2
-    joint_limits: {q_low: -1.6, q_high: 1.6, delta: 2.2, k_j: 2.0}     # (3.44)
-    collision: {d_s: 0.05, k: 1.0}                                      # (3.45)-(3.46)
-  force_pose:                           # (3.21)
-    K_P: 2.0e+5                         # K_P = 2e5 I_3
-    K_D: 150.0                          # K_D = 150 I_3
+controller:
+  name: parallel_force                  # planner (3.20) + parallel force/pose control (3.21)
+  params:
+    f_d: [2.0, 2.0, 0.2, 0.2]           # 3.2.4: 2, -2, 0.2, -0.2 N (signs: opposite sides)
+    # (3.21): K_P = 2e5 I_3, K_D = 150 I_3 on the planar pose (x, z, theta); the rows
+    # [x, y, z, rx, ry, rz] here. The rotational rows at 2e5 N m/rad are not stable on these
+    # links at any affordable step, so they are softer (see parallel_force.from_world).
+    K_P: [2.0e+5, 2.0e+5, 2.0e+5, 20.0, 20.0, 20.0]
+    K_D: [150.0, 150.0, 150.0, 0.2, 0.2, 0.2]
     k_F: [12.5, 12.5, 1.25, 1.25]
     k_I: 10.0
+    arm_kp: 20.0                        # not in the thesis: "any joint motion control" (3.1.2)
+    arm_kd: 0.5
+    rho0: 0.0                           # tasks fade in from t = 0 as (3.17) with tau = 0
+    # The planner never reads the plant (no object feedback), so its plan (3.20) is computed
+    # once with sample time plan_dt (its T of (3.11)) over `duration` s and played back,
+    # q_d(t) = q_d(k) + (t - kT) qdot_d(k) (its own Euler integration); set both to null to
+    # run the planner inside the loop every control period instead.
+    plan_dt: 0.001
+    duration: 4.0
+    planner:
+      K_o: 450.0                        # K_o = 450 I_12 (object pose error)
+      # task gains in priority order: t1 moment residual eps_m (scalar, k_t1 = 30),
+      # t2 symmetric grasp sigma_s (2 rows, K_t2 = 73.5 I_2), t3 manipulability sigma_w
+      # (4 rows, K_t3 = 180 I_4); the sizes of I_2 and I_4 fix which gain is which
+      k_t: [30.0, 73.5, 180.0]
+      xi_bar: 0.0                       # (3.38) activation threshold
+      w_d: [1.80, 1.30, 1.80, 1.30]     # (3.42)
+      w_bar: 0.0
+      q_limit: 1.6                      # (3.44): +-1.6 rad, delta = 2.2, k_j = 2
+      delta: 2.2
+      k_jl: 2.0
+      d_s: 0.05                         # (3.46): d_s = 50 mm, k = 1
+      k_ca: 1.0
+      arm_weight: 4.0                   # W = diag(4 4 e_5 4 4 e_5) on q (3.2.4)
+      # not in the thesis (see planner.case_study): supervisor thresholds and rates
+      cost_high: 0.01
+      cost_low: 0.002
+      mu: 100.0
+      k_grad: 5.0
+      reinsert_step: 0.1
+      slide_weight: 100.0
 task:
+  case: dual_arm_box                    # armhand_jax.cases.ch3
   object_pose: [0.0, 0.1, 0.0]          # x, z (m), angle (rad), kept during the task
   normal_force: [2.0, 2.0, 0.2, 0.2]    # desired, compressive positive
   # The symmetric-grasp targets of (3.38) for tips 3 and 4 in this world's chart: the
@@ -60,5 +86,5 @@ task:
   thesis_xi_desired: [-0.030, 0.0845]
 output:
   dir: runs/ch3_dual_arm_box
-  log_every: 10
+  log_every: 10         # a record every 1 ms
   plots: true

@@ -28,7 +28,8 @@ from typing import Any
 from armhand_jax.errors import unknown_name
 
 # task.case -> module path of its evaluator
-CASES: dict[str, str] = {}
+CASES: dict[str, str] = {"dual_arm_box": "armhand_jax.cases.ch3"}
+CASES["arm_hand"] = "armhand_jax.cases.ch5"  # chapter 5, thesis 5.2
 
 
 def register(case: str, module: str) -> None:

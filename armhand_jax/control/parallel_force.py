@@ -336,7 +336,8 @@ def parallel_force(
             K = plan_table.q.shape[0]
             k = jnp.clip(jnp.floor(t / plan_dt + 1e-9).astype(jnp.int32), 0, K - 1)
             out = jax.tree_util.tree_map(lambda x: x[k], plan_table)
-            q_tilde_d = out.q + (t - k * plan_dt) * out.qdot
+            # hold the last sample past the end of the table (no extrapolation)
+            q_tilde_d = out.q + jnp.clip(t - k * plan_dt, 0.0, plan_dt) * out.qdot
         q_d, qd_d = q_tilde_d[:n], out.qdot[:n]
         kin = forward_kinematics(system, obs.q)
         kin_d = forward_kinematics(system, q_d)
@@ -400,7 +401,7 @@ _CASE_STUDY_KEYS = ("f_d", "K_P", "K_D", "k_F", "k_I", "arm_kp", "arm_kd", "peri
                     "gravity_compensation", "rho0", "planner", "plan_dt", "duration")
 
 
-def from_world(system, world, cfg=None):
+def from_world(system, world, cfg=None, period: float | None = None):
     """``(controller, params)`` of the 3.2 case study for a planar box world (the registry's
     ``parallel_force`` factory).
 
@@ -423,8 +424,8 @@ def from_world(system, world, cfg=None):
     f_d = cfg.pop("f_d", (2.0, 2.0, 0.2, 0.2))
     rho0 = cfg.pop("rho0", 0.0)
     prob = ch3_problem(system, world.meta, world.q0, f_d=f_d, **dict(cfg.pop("planner", {})))
-    if "period" not in cfg:
-        cfg["period"] = float(world.mj_model.opt.timestep)
+    if "period" not in cfg:  # the engine's control period, else the model timestep
+        cfg["period"] = float(period if period is not None else world.mj_model.opt.timestep)
     cfg.setdefault("k_F", (12.5, 12.5, 1.25, 1.25))
     # The thesis's K_P = 2e5 I_3, K_D = 150 I_3 act on the planar pose (x, z, theta). On the
     # world's links (Table 4.1 inertias) the rotational rows at 2e5 N m/rad are unstable at any
@@ -445,7 +446,6 @@ def from_world(system, world, cfg=None):
 try:  # join the controller registry when the control package provides it
     from armhand_jax.control import register as _register
 
-    _register("parallel_force", lambda system, world, cfg: from_world(system, world, cfg),
-              replace=True)
+    _register("parallel_force", from_world, replace=True)
 except ImportError:  # pragma: no cover - control/__init__ absent
     pass

@@ -1,0 +1,169 @@
+"""The 3.2 case study from its config: the evaluator (armhand_jax.cases.ch3) on a synthetic
+trajectory with known answers, and a short closed-loop run of the configured planner +
+parallel force/pose controller on CPU MuJoCo through ``armhand simulate``."""
+
+import json
+import os
+import types
+
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+
+from armhand_jax import cases, cli
+from armhand_jax.config import load_config
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+CH3 = os.path.join(ROOT, "configs", "ch3_dual_arm_box.yaml")
+
+
+@pytest.fixture(scope="module")
+def world():
+    from armhand_jax import worlds
+
+    cfg = load_config(CH3)
+    return cfg, worlds.build(cfg.world, cfg.sim)
+
+
+def _synthetic(w, T=60, dt=0.01):
+    """A trajectory of one world with known values: joints drifting linearly from q0, the
+    manipulability task removed at record 10 and reinserted at 30, forces decaying to f_d."""
+    n, N = w.system.n, 4
+    t = dt * np.arange(T)
+    drift = np.linspace(0, 1, T)[:, None] * np.linspace(-0.1, 0.1, n)[None, :]
+    q = np.asarray(w.q0)[None, :] + drift
+    active = np.ones((T, 3))
+    active[10:30, 2] = 0.0
+    f_d = np.array([2.0, 2.0, 0.2, 0.2])
+    f_n = f_d[None, :] + np.exp(-t)[:, None] * np.array([0.5, -0.5, 0.1, -0.1])
+    pos = np.tile([0.001, 0.0, 0.102], (T, 1))
+    a = 0.01  # object angle about +y
+    quat = np.tile([np.cos(a / 2), 0.0, np.sin(a / 2), 0.0], (T, 1))
+    costs = np.stack([np.linspace(0, 0.02, T), np.zeros(T)], -1)
+    sig = np.zeros((T, 7))
+    sig[:, 0] = np.exp(-5 * t) * 1e-4
+    sig[:, 1:3] = np.exp(-5 * t)[:, None] * np.array([0.02, 0.01])
+    traj = {"t": t, "q": q[None], "normal_force": f_n[None], "object_pos": pos[None],
+            "object_quat": quat[None], "tau": np.zeros((1, T, n)),
+            "diverged": np.zeros((1, T), bool),
+            "info.object_error": np.zeros((1, T, 3 * N)), "info.active": active[None],
+            "info.rho": active[None], "info.costs": costs[None], "info.sigmas": sig[None],
+            "info.q_d": q[None], "info.main_residual": np.zeros((1, T, 3 * N))}
+    return traj, q, f_d, f_n, pos, a
+
+
+def test_evaluator_recovers_the_known_quantities_of_a_synthetic_trajectory(world, tmp_path):
+    cfg, w = world
+    traj, q, f_d, f_n, pos, a = _synthetic(w)
+    setup = types.SimpleNamespace(world=w)
+    ev = cases.get("dual_arm_box")
+    assert cases.evaluator(cfg) is ev
+    res = ev.evaluate(cfg, traj, setup)
+    m = res["worlds"][0]
+    t = traj["t"]
+    # stack history from the logged stack status
+    assert m["stack_history"] == [
+        {"t": t[10], "task": "manipulability", "event": "removed"},
+        {"t": t[30], "task": "manipulability", "event": "reinserted"}]
+    assert m["task_removed_at_s"]["moment_residual"] == []
+    # simplified manipulability (3.41), thesis joint numbers (1-based)
+    qf = q[-1]
+    s2 = lambda *j: 0.5 * sum(np.sin(qf[i - 1]) ** 2 for i in j)  # noqa: E731
+    ref = [s2(2, 3, 4, 5), s2(2, 6, 7), s2(9, 10, 11, 12), s2(9, 13, 14)]
+    np.testing.assert_allclose(m["manipulability_final"], ref, rtol=1e-12)
+    np.testing.assert_allclose(m["manipulability_shortfall_final"],
+                               np.maximum(np.array([1.8, 1.3, 1.8, 1.3]) - ref, 0), rtol=1e-12)
+    # force errors: mean of f_d - f_n over the last 0.5 s
+    late = t >= t[-1] - 0.5 + 1e-12
+    np.testing.assert_allclose(m["normal_force_error_final_N"], (f_d - f_n)[late].mean(0),
+                               rtol=1e-12)
+    # object pose offset: desired (0, 0.1, 0) minus actual (x, z, angle about +y)
+    np.testing.assert_allclose(m["object_pose_offset_final"], [-0.001, -0.002, -a], atol=1e-12)
+    assert m["joint_limit_cost_max"] == pytest.approx(0.02)
+    assert m["moment_residual_final"] == pytest.approx(sig_final := 1e-4 * np.exp(-5 * t[-1]))
+    assert sig_final > 0
+    np.testing.assert_allclose(m["symmetric_grasp_error_final_m"],
+                               np.exp(-5 * t[-1]) * np.array([0.02, 0.01]), rtol=1e-12)
+    assert m["joint_limit_margin_mechanical_min_rad"] == pytest.approx(
+        1.74 - np.abs(q).max(), abs=1e-12)
+    # fingertip distances against MuJoCo C's site positions at the last record
+    mm, d = w.mj_model, mujoco.MjData(w.mj_model)
+    mins = []
+    for k in range(len(t)):
+        d.qpos[w.system.qpos_adr] = q[k]
+        mujoco.mj_forward(mm, d)
+        p = np.array([d.geom(f"pad{j}_geom").xpos for j in (3, 4)])
+        mins.append(np.linalg.norm(p[0] - p[1]))
+        if k == len(t) - 1:  # pad axes (site z) against the faces' normals (top: +z)
+            z = d.site_xmat[[f.tip_site_id for f in w.system.fingers]].reshape(-1, 3, 3)[:, :, 2]
+            # outward normals of the top, bottom, top, bottom faces turned by a about +y
+            n_w = np.array([1.0, -1.0, 1.0, -1.0])[:, None] * np.array([np.sin(a), 0, np.cos(a)])
+    assert m["finger_distance_min_m"]["3-4"] == pytest.approx(min(mins), abs=1e-12)
+    tilt = np.arccos(np.minimum(np.abs(np.sum(z * n_w, axis=1)), 1.0))
+    np.testing.assert_allclose(m["pad_tilt_final_rad"], tilt, atol=1e-9)
+    summary = res["summary"]["ch3"]
+    assert summary["stack_history"] == m["stack_history"] and summary["n_worlds"] == 1
+    json.dumps(res)  # JSON-ready
+    files = ev.plots(str(tmp_path), cfg, traj, setup)
+    assert len(files) == 6 and all(os.path.getsize(f) > 1000 for f in files)
+
+
+def test_evaluator_without_the_planners_info_reports_the_plant_metrics_only(world):
+    cfg, w = world
+    traj, *_ = _synthetic(w)
+    plain = {k: v for k, v in traj.items() if not k.startswith("info.")}
+    m = cases.get("dual_arm_box").evaluate(cfg, plain, types.SimpleNamespace(world=w))["worlds"][0]
+    assert "normal_force_error_final_N" in m and "stack_history" not in m
+
+
+def test_configured_controller_runs_a_few_periods_on_mujoco_and_logs_its_info(tmp_path):
+    """The config's controller is the planner (3.20) + parallel force/pose law (3.21): a few
+    control periods from the initial grasp on CPU MuJoCo, with its info in the trajectory and
+    the case metrics in metrics.json. The gains of this config (thesis's k_t1 = 30 on the
+    scalar moment residual, K_t2 = 73.5 I_2 on the symmetric grasp) reach the planner."""
+    rc = cli.main(["simulate", CH3, "--engine", "mujoco", "--out", str(tmp_path), "--x64",
+                   "--no-progress", "--duration", "0.003",
+                   "--set", "controller.params.duration=0.003", "--set", "output.plots=false",
+                   "--set", "output.log_every=5"])
+    assert rc == 0
+    m = json.loads((tmp_path / "metrics.json").read_text())
+    traj = np.load(tmp_path / "trajectory.npz")
+    assert m["controller"] == "parallel_force" and m["case"] == "dual_arm_box"
+    assert m["control_period_s"] == pytest.approx(1e-4)
+    T = len(traj["t"])
+    assert T == 6 and not traj["diverged"].any()
+    for k in ("q_d", "active", "rho", "costs", "sigmas", "object_error", "force_error",
+              "finger_pose_error"):
+        assert f"info.{k}" in traj, k
+    assert traj["info.sigmas"].shape == (1, T, 7) and traj["info.active"].shape == (1, T, 3)
+    # at t = 0 the reference is the measured grasp: the finger pose errors vanish and the
+    # force errors are f_d minus the world's initial (weight-supporting) pad forces
+    assert np.abs(traj["info.finger_pose_error"][0, 0]).max() < 1e-9
+    np.testing.assert_allclose(traj["info.force_error"][0, 0],
+                               np.array([2.0, 2.0, 0.2, 0.2]) - traj["normal_force"][0, 0],
+                               atol=1e-9)
+    # the rho of the tasks fade in from 0 (3.17) and the pads keep contact
+    assert traj["info.rho"][0, 0].max() == 0.0 and traj["info.rho"][0, -1].min() > 0.0
+    assert np.all(traj["normal_force"] > 0.0)
+    w = m["worlds"][0]
+    for k in ("stack_history", "moment_residual_final", "symmetric_grasp_error_final_m",
+              "manipulability_final", "normal_force_error_final_N", "joint_limit_cost_max",
+              "collision_cost_max", "object_pose_offset_final"):
+        assert k in w, k
+
+
+def test_config_gains_reach_the_planner_in_the_thesis_order(world):
+    """3.2.4: k_t1 = 30 (scalar: the moment residual t1), K_t2 = 73.5 I_2 (the two rows of the
+    symmetric grasp t2), K_t3 = 180 I_4 (the four manipulabilities t3)."""
+    from armhand_jax.planner.case_study import ch3_problem
+
+    cfg, w = world
+    pl = cfg.controller.params.planner.to_dict()
+    pr = ch3_problem(w.system, w.meta, w.q0, **pl)
+    assert [float(g) for g in pr.params.task_gains] == [30.0, 73.5, 180.0]
+    sizes = [int(np.size(pr.model.tasks[h](jnp.asarray(pr.q_tilde0), pr.params.task_params[h])))
+             for h in range(3)]
+    assert sizes == [1, 2, 4]
+    assert float(pr.params.K_o) == 450.0
+    np.testing.assert_allclose(np.asarray(pr.params.task_params[2]["w_d"]), [1.8, 1.3, 1.8, 1.3])
