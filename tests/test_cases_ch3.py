@@ -104,6 +104,14 @@ def test_evaluator_recovers_the_known_quantities_of_a_synthetic_trajectory(world
     np.testing.assert_allclose(m["pad_tilt_final_rad"], tilt, atol=1e-9)
     summary = res["summary"]["ch3"]
     assert summary["stack_history"] == m["stack_history"] and summary["n_worlds"] == 1
+    # Theorem 1 per finger: planar rows (x, z, theta) for 3 joints, (x, z) for 2; the printed
+    # gains 2e5 I, 150 I hold for some rho on the 2-joint fingers at their final configuration
+    th = summary["theorem1"]["fingers"]
+    assert [f["rows"] for f in th] == [[0, 2, 4], [0, 2], [0, 2, 4], [0, 2]]
+    assert th[1]["thesis_final"]["holds"] and th[3]["thesis_final"]["holds"]
+    for f in th:
+        b = f["bounds_final"]
+        assert 0 < b["lambda_m"] <= b["lambda_M"] and b["cond_max"] >= 1.0
     json.dumps(res)  # JSON-ready
     files = ev.plots(str(tmp_path), cfg, traj, setup)
     assert len(files) == 6 and all(os.path.getsize(f) > 1000 for f in files)

@@ -333,3 +333,56 @@ def test_precomputed_plan_is_played_back_as_the_planners_euler_integration(two_a
         ref = table.q[k][:n] + (t - k * T) * table.qdot[k][:n]
         np.testing.assert_allclose(np.asarray(info["q_d"]), np.asarray(ref), atol=1e-13)
     assert float(jnp.abs(table.qdot[0]).max()) > 0.1
+
+
+def test_operational_space_bounds_match_the_kinetic_energy_of_the_finger(two_arm):
+    """M_x of (3.22) for finger a_index (3 joints, rows x, y, z): x_dot^T M_x x_dot = q_dot^T B
+    q_dot for x_dot = J q_dot, with J from finite differences of the tip position and B from
+    mj_mulM; the eigenvalue bounds then bracket the Rayleigh quotients, and k_c bounds the
+    finite-difference rate of change of M_x along each unit operational velocity."""
+    import mujoco
+
+    from armhand_jax.control.parallel_force import operational_space_bounds
+
+    s, j = two_arm, 0
+    m, d = s.mj_model, mujoco.MjData(s.mj_model)
+    f = s.fingers[j]
+    qi = np.asarray(f.q_index)
+    cols = np.asarray(s.dof_adr)[qi]
+    rng = np.random.default_rng(4)
+    q = rng.uniform(-0.8, 0.8, s.n)
+
+    def tip(qq):
+        d.qpos[:] = m.qpos0
+        d.qpos[s.qpos_adr] = qq
+        mujoco.mj_kinematics(m, d)
+        return d.site_xpos[f.tip_site_id].copy()
+
+    h = 1e-6
+    J = np.stack([(tip(q + h * e) - tip(q - h * e)) / (2 * h)
+                  for e in np.eye(s.n)[qi]], axis=1)  # (3, 3)
+    b = operational_space_bounds(s, q[None], j, rows=(0, 1, 2))
+    d.qpos[:] = m.qpos0
+    d.qpos[s.qpos_adr] = q
+    mujoco.mj_forward(m, d)
+    for _ in range(5):
+        qd = np.zeros(m.nv)
+        qd[cols] = rng.normal(size=cols.size)
+        Bqd = np.zeros(m.nv)
+        mujoco.mj_mulM(m, d, Bqd, qd)
+        xd = J @ qd[cols]
+        Mx = np.linalg.inv(J @ np.linalg.solve(_finger_B(m, d, cols), J.T))
+        np.testing.assert_allclose(xd @ Mx @ xd, qd @ Bqd, rtol=1e-6)
+        ray = (qd @ Bqd) / (xd @ xd)
+        assert b["lambda_m"] * (1 - 1e-6) <= ray <= b["lambda_M"] * (1 + 1e-6)
+    assert b["k_c"] > 0 and np.isfinite(b["k_c"])
+    with pytest.raises(InputError):
+        operational_space_bounds(s, q[None], 1, rows=(0, 1, 2))  # a_thumb: 2 joints
+
+
+def _finger_B(m, d, cols):
+    import mujoco
+
+    B = np.zeros((m.nv, m.nv))
+    mujoco.mj_fullM(m, d, B)
+    return B[np.ix_(cols, cols)]

@@ -260,8 +260,71 @@ def world_metrics(cfg, traj: Mapping, setup, w: int) -> dict:
     return out
 
 
-def evaluate(cfg, traj: Mapping, setup) -> dict:
-    """``{"worlds": [...], "summary": {...}}`` of the 3.2 case study (see the module doc)."""
+PLANAR_ROWS = {3: (0, 2, 4), 2: (0, 2)}  # operational rows of a planar finger: x, z (, theta)
+
+
+def theorem1_check(cfg, traj: Mapping, setup, w: int = 0, stride: int = 50,
+                   Phi: float = 0.01, rhos=None) -> dict:
+    """Theorem 1's conditions (A.20), (A.29) for the configured gains of each finger, with the
+    model bounds (lambda_m, lambda_M, k_c of :func:`~armhand_jax.control.parallel_force.
+    operational_space_bounds`) taken at the final configuration of world ``w`` and over every
+    ``stride``-th record; k_n = 0 (flat box faces: n is constant along a face, (3.27)), pad
+    stiffness k of the world, domain radius ``Phi``. rho is free in the proof: a finger's
+    conditions hold if some rho of ``rhos`` (default 1e-3..1e4) satisfies them. The gains are
+    also checked as the thesis prints them, K_P = 2e5 I_3, K_D = 150 I_3 on every row."""
+    import jax.numpy as jnp
+
+    from armhand_jax.control.parallel_force import (
+        Theorem1Bounds,
+        Theorem1Gains,
+        operational_space_bounds,
+        theorem1_rho_scan,
+    )
+
+    system = setup.world.system
+    c = _get(cfg, "controller.params", {}) or {}
+    N = system.n_fingers
+    K_P = np.broadcast_to(np.asarray(_get(c, "K_P", (2e5, 2e5, 2e5, 20.0, 20.0, 20.0)),
+                                     float), (6,))
+    K_D = np.broadcast_to(np.asarray(_get(c, "K_D", (150.0, 150.0, 150.0, 0.2, 0.2, 0.2)),
+                                     float), (6,))
+    k_F = np.broadcast_to(np.asarray(_get(c, "k_F", (12.5, 12.5, 1.25, 1.25)), float), (N,))
+    k_I = np.broadcast_to(np.asarray(_get(c, "k_I", 10.0), float), (N,))
+    k = float(setup.world.meta["pad"]["stiffness"])
+    rhos = jnp.asarray(np.logspace(-3, 4, 141) if rhos is None else rhos)
+    q = np.asarray(traj["q"][w], dtype=float)
+    out = {"Phi": Phi, "k_n": 0.0, "k": k, "fingers": []}
+    for j in range(N):
+        rows = PLANAR_ROWS.get(len(system.fingers[j].q_index), (0, 2))
+        res_j = {"rows": list(rows)}
+        for where, qs in (("final", q[-1:]), ("trajectory", q[::stride])):
+            b = operational_space_bounds(system, qs, j, rows)
+            res_j[f"bounds_{where}"] = b
+            bounds = Theorem1Bounds(lambda_m=b["lambda_m"], lambda_M=b["lambda_M"],
+                                    k_c=b["k_c"], k_n=0.0, Phi=Phi, rho=1.0, k=k)
+            for name, (kp, kd) in (("configured", (K_P[list(rows)], K_D[list(rows)])),
+                                   ("thesis", (2e5, 150.0))):
+                g = Theorem1Gains(K_P=jnp.asarray(kp), K_D=jnp.asarray(kd),
+                                  k_F=float(k_F[j]), k_I=float(k_I[j]))
+                r = theorem1_rho_scan(g, bounds, rhos)
+                ok, okc = np.asarray(r.holds), np.asarray(r.holds_corrected)
+                q22 = np.asarray(r.q22_positive)
+                rng = lambda m: [float(rhos[m].min()), float(rhos[m].max())] if m.any() else None  # noqa: E731,E501
+                res_j[f"{name}_{where}"] = {
+                    "holds": bool(ok.any()), "holds_corrected": bool(okc.any()),
+                    "rho_range": rng(ok), "rho_range_corrected": rng(okc),
+                    # which condition fails: each one's rho set (A.29 only where Q22 > 0)
+                    "a20_rho_range": rng(np.asarray(r.a20)),
+                    "a29_rho_range": rng(np.asarray(r.a29) & q22),
+                    "q22_rho_range": rng(q22),
+                }
+        out["fingers"].append(res_j)
+    return out
+
+
+def evaluate(cfg, traj: Mapping, setup, theorem1: bool = True) -> dict:
+    """``{"worlds": [...], "summary": {...}}`` of the 3.2 case study (see the module doc);
+    ``theorem1``: add :func:`theorem1_check` of world 0 to the summary."""
     W = np.asarray(traj["q"]).shape[0]
     worlds = [world_metrics(cfg, traj, setup, w) for w in range(W)]
     w0 = worlds[0]
@@ -271,6 +334,8 @@ def evaluate(cfg, traj: Mapping, setup) -> dict:
             "joint_limit_margin_mechanical_min_rad")
     summary = {"ch3": {k: w0[k] for k in keys if k in w0}}
     summary["ch3"]["n_worlds"] = W
+    if theorem1:
+        summary["ch3"]["theorem1"] = theorem1_check(cfg, traj, setup)
     if W > 1:
         fe = np.array([np.abs(w["normal_force_error_final_N"]) for w in worlds])
         summary["ch3"]["normal_force_error_final_abs_max_N"] = _flt(fe.max(axis=0))

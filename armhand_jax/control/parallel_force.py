@@ -202,6 +202,64 @@ def theorem1_rho_scan(gains: Theorem1Gains, bounds: Theorem1Bounds, rhos) -> The
     return jax.vmap(lambda r: theorem1_conditions(gains, bounds._replace(rho=r)))(rhos)
 
 
+def operational_space_bounds(system, qs, finger: int, rows=(0, 1, 2, 3, 4, 5),
+                             h: float = 1e-6) -> dict:
+    """Model bounds of Theorem 1 for finger ``finger`` over the configurations ``qs`` (K, n),
+    from MuJoCo C: the operational-space inertia of (3.22), ``M_x = (J B^-1 J^T)^-1`` with B
+    the finger's block of the joint-space inertia (the palm held still) and J the rows ``rows``
+    of the tip site's [linear; angular] Jacobian relative to the palm (world frame), and an
+    estimate of k_c in ``||C(x, xdot)|| <= k_c ||xdot||`` (3.26).
+
+    Use as many rows as the finger has joints (a planar 3-joint finger: x, z, theta_y =
+    rows (0, 2, 4); a 2-joint finger: (0, 2)) so that M_x exists. k_c is estimated from
+    ``C ~ dM_x/dt / 2`` by central differences along the joint velocity of each unit
+    operational velocity: ``k_c ~ max_q sqrt(sum_k ||dM_x/dx_k||^2) / 2`` (a Frobenius bound;
+    the exact constant needs the Christoffel symbols of M_x). Returns ``{"lambda_m",
+    "lambda_M", "k_c", "cond_max"}`` over ``qs``.
+    """
+    import mujoco
+
+    m = system.mj_model
+    d = mujoco.MjData(m)
+    f = system.fingers[finger]
+    cols = np.asarray(system.dof_adr)[np.asarray(f.q_index)]
+    rows = np.asarray(rows, dtype=int)
+    if rows.size > cols.size:
+        raise InputError(f"finger {finger} has {cols.size} joints; M_x needs at most that many "
+                         f"operational rows, got {rows.size}")
+    base = np.asarray(m.qpos0).copy()
+
+    def at(q):
+        d.qpos[:] = base
+        d.qpos[system.qpos_adr] = q
+        d.qvel[:] = 0.0
+        mujoco.mj_forward(m, d)
+        jp, jr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
+        mujoco.mj_jacSite(m, d, jp, jr, f.tip_site_id)
+        J = np.vstack([jp, jr])[rows][:, cols]
+        B = np.zeros((m.nv, m.nv))
+        mujoco.mj_fullM(m, d, B)
+        B = B[np.ix_(cols, cols)]
+        return np.linalg.inv(J @ np.linalg.solve(B, J.T)), J
+
+    lm, lM, kc, cond = np.inf, 0.0, 0.0, 0.0
+    qidx = np.asarray(f.q_index)
+    for q in np.asarray(qs, dtype=float):
+        Mx, J = at(q)
+        ev = np.linalg.eigvalsh(0.5 * (Mx + Mx.T))
+        lm, lM, cond = min(lm, ev[0]), max(lM, ev[-1]), max(cond, ev[-1] / ev[0])
+        Jp = np.linalg.pinv(J)
+        tot = 0.0
+        for k in range(rows.size):
+            dq = np.zeros_like(q)
+            dq[qidx] = Jp[:, k]
+            dM = (at(q + h * dq)[0] - at(q - h * dq)[0]) / (2 * h)
+            tot += np.linalg.norm(dM, 2) ** 2
+        kc = max(kc, 0.5 * np.sqrt(tot))
+    return {"lambda_m": float(lm), "lambda_M": float(lM), "k_c": float(kc),
+            "cond_max": float(cond)}
+
+
 # ----- the Controller (planner (3.20) + law (3.21) for the fingers + joint PD for the arms) -----
 class ParallelForceGains(NamedTuple):
     """Controller gains as raw parameters, ``value = exp(raw)`` (:func:`~armhand_jax.control.
