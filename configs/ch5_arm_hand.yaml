@@ -5,7 +5,6 @@
 # of the base frame, holding y, ending with the object's x axis parallel to the world x, while a
 # human pushes and pulls the handle; finally the object is pressed against a horizontal table.
 # Feedback: arm joints 500 Hz, hand joints 100 Hz, wrist F/T 500 Hz, tactile 40 Hz.
-# Runnable now with pd_hold; the thesis controller is recorded under thesis_controller (issue 7).
 world:
   name: wam
   object: handle_box
@@ -38,13 +37,18 @@ sensors:
 nominal:
   enabled: false        # 5.2: static compensation (5.3) only; no mismatch stated
   link_length: [1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0]
-controller: pd_hold
-thesis_controller:
-  name: wrist_impedance   # issue 7: (5.1) hand planner, (5.2)-(5.3) wrist impedance, (5.6)-(5.7)
-  params:
-    compensation: static          # only the static compensation (5.3) was used
-    compliant_axes: [1, 0, 1, 1, 0, 1]   # the y force and the moment about y are not fed back
-  # the thesis prints no gains for chapter 5
+controller:
+  name: wrist_impedance   # (5.1)/(5.8) hand planner 100 Hz, (5.2)-(5.3) wrist impedance and
+  params:                 # (5.7) CLIK 500 Hz, joint tracking (Fig. 5.1)
+    f_desired: [5.0, 5.0, 10.0]   # 5.2.1: F1, F2, thumb (projected on the internal forces)
+    compensation: static          # only the static compensation (5.3) was used (5.2.1)
+    mask: [1, 0, 1, 1, 0, 1]      # the y force and the moment about y are not fed back
+    trajectory:                   # fifth-order, -0.5 m z and +0.3 m x of the base, y held,
+      - start: 24.0               # ending with the object's x axis along the world x
+        duration: 8.0             # the thesis's last 16 s: motion to ~32 s, then the press
+        dp: [0.3, 0.0, -0.5]
+        align_object_x: true
+    # the thesis prints no gains for chapter 5: the controller's defaults (DEFAULT_GAINS)
 task:
   case: arm_hand
   normal_force: [5.0, 5.0, 10.0]

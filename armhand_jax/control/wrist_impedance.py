@@ -697,7 +697,7 @@ def wrist_impedance_controller(system, world=None, *, arm=0, arm_period: float =
                      n_palm=state.n_palm)
         info = {"clik_error": e_p, "h": h, "h_a": h_a, "h_comp": h_comp,
                 "p_d": target.p, "quat_d": target.quat, "p_r": ref.p, "quat_r": ref.quat,
-                "p_a": p_a, "quat_a": mat_to_quat(R_a), "f_cE": f_c}
+                "p_a": p_a, "quat_a": mat_to_quat(R_a), "f_cE": f_c, "q_r": out.q_r}
         return state._replace(ref=ref, clik=xi, vdot_r=vdot_r), out, info
 
     # --- joint tracking -------------------------------------------------------------------
