@@ -121,6 +121,7 @@ def test_evaluator_reports_the_known_errors_of_a_synthetic_trajectory(setup):
     # the palm stands still, so the object's motion is all slip in the hand
     assert w["object_slip_in_palm_m"]["press"] == pytest.approx(
         np.linalg.norm(ch5.task_of(cfg)["displacement"]), rel=1e-9)
+    np.testing.assert_allclose(w["object_creep_rate_grasp_m_per_s"], 0.0, atol=1e-12)
     # CLIK error: the reference 1 mm above FK(q_r) along z, nothing else
     ce = w["clik_error_reference"]["grasp"]
     assert ce["z"]["max_abs"] == pytest.approx(1e-3, abs=1e-9)
@@ -158,8 +159,16 @@ def test_evaluator_flags_a_lost_contact_and_runs_without_controller_info(setup):
     i = np.searchsorted(traj["t"], 30.0)
     traj["normal_force"] = traj["normal_force"].copy()
     traj["normal_force"][0, i, 1] = 0.0
+    # a steady creep down of 0.3 mm/s through the grasp phase (the palm holds still)
+    t = traj["t"]
+    traj["object_pos"] = traj["object_pos"].copy()
+    traj["object_pos"][0, :, 2] -= 3e-4 * np.minimum(t, 24.0)
     r = ch5.evaluate(cfg, traj, st)
     w = r["worlds"][0]
+    _, q_a = ch5.palm_poses(st, traj["q"][0, :1])
+    np.testing.assert_allclose(w["object_creep_rate_grasp_m_per_s"],
+                               ch5._qmat(q_a[0]).T @ [0.0, 0.0, -3e-4], atol=1e-12)
+    assert r["summary"]["arm_hand"]["object_creep_speed_grasp_m_per_s"] == pytest.approx(3e-4)
     assert w["contact_lost"] is True
     assert w["contact_lost_at"] == pytest.approx(traj["t"][i])
     assert "clik_error_reference" not in w and "compliance" not in w

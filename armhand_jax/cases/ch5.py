@@ -14,7 +14,8 @@ Quantities (world = WAM base frame; per world, and summarised over worlds):
   ``task.settle`` s (default 2 s);
 * ``contact_lost``: a measured normal force <= 0 anywhere; the minimum force per phase;
 * the object's slip in the hand: the object's position and orientation in the palm frame
-  relative to t = 0 (the palm pose from the plant's forward kinematics of the measured q);
+  relative to t = 0 (the palm pose from the plant's forward kinematics of the measured q),
+  and its steady creep rate over the settled grasp (least-squares slope, palm axes);
 * the pose error of the object (5.9) with measured pose, Fig. 5.7: dp_o = p_od - p_o, the
   vector part of Q_od * Q_o^-1, per base axis, RMS and max |.| per phase -- the stiff axis y
   (position) and about y (the masked components), the compliant x, z;
@@ -296,6 +297,11 @@ def evaluate_world(traj: Mapping, w: int, setup, task: Mapping) -> dict:
                                      0, 1))
     out["object_slip_in_palm_m"] = {k: (float(np.linalg.norm(slip[sel[k]], axis=1).max())
                                         if sel[k].any() else None) for k in PHASES}
+    st_ = sel["settled"]
+    if st_.sum() > 2:  # steady creep of the held object (palm axes), least squares over time
+        A = np.column_stack([t[st_], np.ones(st_.sum())])
+        out["object_creep_rate_grasp_m_per_s"] = np.linalg.lstsq(
+            A, slip[st_], rcond=None)[0][0].tolist()
     out["object_slip_in_palm_final_m"] = slip[-1].tolist()   # palm axes
     out["object_slip_in_palm_rot_max_rad"] = float(slip_ang.max())
     out["object_slip_world_final_m"] = (R_a[-1] @ slip[-1]).tolist()
@@ -451,6 +457,9 @@ def _headline(w: Mapping) -> dict:
               "clik_error_reference_max_rad"):
         if k in w:
             out[k] = w[k]
+    if "object_creep_rate_grasp_m_per_s" in w:
+        out["object_creep_speed_grasp_m_per_s"] = float(np.linalg.norm(
+            w["object_creep_rate_grasp_m_per_s"]))
     for ph in PHASES:
         v = get(("object_slip_in_palm_m", ph))
         if v is not None:
