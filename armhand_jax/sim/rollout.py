@@ -86,11 +86,13 @@ class SimConfig:
       checkpoint: ``jax.checkpoint`` each control period.
       guard: cut the gradient of diverged worlds (custom VJP).
       limits: divergence thresholds.
-      unroll_substeps: unroll factor of the physics-substep loop; ``None``: fully unrolled
-        up to 4 substeps, a loop beyond. Three nested XLA loops (log records, control
-        periods, substeps) made XLA's CPU compiler need 4.1 GB for a 9-dof test world and
-        more than 12 GB for the chapter 5 world (two substeps), against 1.1 GB with the
-        substeps unrolled.
+      unroll_substeps: unroll factor of the physics-substep loop (default 1: a loop). Three
+        nested XLA loops (log records, control periods, substeps) made XLA's CPU compiler
+        need 4.1 GB for a 9-dof test world and more than 12 GB for the chapter 5 world (two
+        substeps), against 1.1 GB unrolled; but with the loop unrolled the multi-rate test
+        world's held contact-force samples changed where both the 4 ms and the 5 ms channels
+        are due (tests/test_sim_rollout.py, sample-and-hold schedule), which is not
+        understood, so unrolling is opt-in and not used by the library.
     """
 
     log_every: int = 1
@@ -102,8 +104,8 @@ class SimConfig:
 
     def substep_unroll(self, substeps: int) -> int:
         if self.unroll_substeps is not None:
-            return max(1, int(self.unroll_substeps))
-        return substeps if substeps <= 4 else 1
+            return max(1, min(int(self.unroll_substeps), substeps))
+        return 1
 
 
 # (t, raw) -> (nbody, 6) xfrc_applied [force; torque] (world frame, at each body's CoM);
