@@ -222,5 +222,37 @@ def test_config_runs_the_chapter_5_controller_closed_loop_in_cpu_mujoco(tmp_path
     assert w["clik_error_reference"]["grasp"]["x"]["max_abs"] < 1e-3
     assert w["pose_error"]["grasp"]["position_m"]["y"]["max_abs"] < 1e-3
     traj = np.load(out / "trajectory.npz")
-    assert traj["info.arm.q_r"].shape == traj["q"].shape
+    assert traj["info.arm.q_r"].shape == traj["q"].shape == traj["info.arm.q_e"].shape
     assert os.path.exists(out / "fig5_3_normal_forces.png")
+
+
+@pytest.mark.slow
+def test_grasp_creep_is_the_soft_friction_regularisation_of_the_pad_contacts(setup):
+    # A held object creeps under MuJoCo's soft friction: a friction row with regulariser R
+    # and reference acceleration -B v (B = 2 / (dmax timeconst)) carries f only while the
+    # contact slips at v = R f / B, so the weight m g, shared by the three pads, makes the
+    # object creep at about R m g / (3 B). 6 s of the grasp phase, CPU MuJoCo.
+    import mujoco
+
+    from armhand_jax.sim import world_keys
+    from armhand_jax.sim.validate import run_mujoco
+
+    cfg, st = setup
+    eng = st.engine
+    m = st.plant.mj_model
+    d = mujoco.MjData(m)
+    d.qpos[:] = st.world.qpos0
+    mujoco.mj_forward(m, d)
+    R = np.mean([d.efc_R[c.efc_address + 1] for c in d.contact[:d.ncon]])
+    B = np.mean([d.efc_KBIP[c.efc_address + 1, 1] for c in d.contact[:d.ncon]])
+    v_pred = R * st.world.meta["object"]["mass"] * 9.81 / (3 * B)
+    r = run_mujoco(eng, st.params, None, st.world.qpos0, st.world.qvel0, world_keys(0, 1)[0],
+                   eng.n_logs_for(6.0))
+    lg = r.log
+    p_a, q_a = ch5.palm_poses(st, np.asarray(lg.q))
+    rel = np.einsum("tji,tj->ti", ch5._qmat(q_a), np.asarray(lg.object_pos) - p_a)
+    t = np.asarray(lg.t)
+    late = t > 3.0
+    v = np.polyfit(t[late], rel[late, 2], 1)[0]   # palm z points down: creep downwards
+    assert v == pytest.approx(v_pred, rel=0.2)
+    np.testing.assert_allclose(np.asarray(lg.normal_force)[-1], [5.0, 5.0, 10.0], atol=0.01)

@@ -21,7 +21,10 @@ Quantities (world = WAM base frame; per world, and summarised over worlds):
   (position) and about y (the masked components), the compliant x, z;
 * the CLIK error, Fig. 5.6, (5.9) with the planned joint positions q_r of (5.6)/(5.7): the
   object pose p_or from the forward kinematics of q_r (the object rigidly in the palm as at
-  t = 0). Reported twice: against the planned object pose (5.9 as printed: it contains the
+  t = 0); q_r is the controller's ``info.arm.q_e``, the joints whose kinematics the CLIK
+  compares with the reference of the same period (the commanded ``q_r`` is one integration
+  step ahead, v dt, 0.2 mm at the motion's peak speed), falling back to ``info.arm.q_r``.
+  Reported twice: against the planned object pose (5.9 as printed: it contains the
   compliant displacement of the impedance reference) and against the impedance reference
   (the inverse-kinematics error proper, what the CLIK drives to zero);
 * the wrist wrench h_a (Fig. 5.5; the wrench the hand exerts on the arm, about the palm
@@ -336,8 +339,9 @@ def evaluate_world(traj: Mapping, w: int, setup, task: Mapping) -> dict:
         out["plan_mismatch_rad"] = float(2 * np.arcsin(np.clip(np.linalg.norm(
             quat_error(q_od_c, q_od), axis=1), 0, 1)).max())
         p_or_ref, q_or_ref = _compose(pr_a, qr_a, r_rel, qr0)   # impedance reference
-        if "arm.q_r" in info:  # CLIK error (Fig. 5.6): FK of the planned joints
-            pe_a, qe_a = palm_poses(setup, info["arm.q_r"])
+        q_e = info.get("arm.q_e", info.get("arm.q_r"))
+        if q_e is not None:  # CLIK error (Fig. 5.6): FK of the planned joints
+            pe_a, qe_a = palm_poses(setup, q_e)
             p_or, q_or = _compose(pe_a, qe_a, r_rel, qr0)
             clik_d = np.concatenate([p_od - p_or, quat_error(q_od, q_or)], axis=1)
             clik_r = np.concatenate([p_or_ref - p_or, quat_error(q_or_ref, q_or)], axis=1)
@@ -580,13 +584,14 @@ def plots(out: str, cfg, traj: Mapping, setup, world: int = 0) -> list[str]:
         save(fig, "fig5_5_wrist_wrench.png")
 
     # Fig. 5.6: CLIK error (object, (5.9) with the planned joints)
-    if "arm.q_r" in info and "arm.p_r" in info:
+    q_e = info.get("arm.q_e", info.get("arm.q_r"))
+    if q_e is not None and "arm.p_r" in info:
         q = np.asarray(traj["q"][world])
         p_a, q_a = palm_poses(setup, q[:1])
         R0 = _qmat(q_a[0])
         r_rel = R0.T @ (p_o[0] - p_a[0])
         q_rel = _qmul(_qconj(q_a[0]), np.asarray(traj["object_quat"][world][0]))
-        pe, qe = palm_poses(setup, info["arm.q_r"])
+        pe, qe = palm_poses(setup, q_e)
         p_or, q_or = _compose(pe, qe, r_rel, q_rel)
         p_ref, q_ref = _compose(info["arm.p_r"], info["arm.quat_r"], r_rel, q_rel)
         e = np.concatenate([p_ref - p_or, quat_error(q_ref, q_or)], axis=1)

@@ -695,9 +695,12 @@ def wrist_impedance_controller(system, world=None, *, arm=0, arm_period: float =
         xi = clik2.clik_integrate(state.clik, xi_dd, dt_arm)
         out = ArmOut(q_r=state.q_init + Tj @ xi.q, qd_r=Tj @ xi.qd, qdd_r=Tj @ xi_dd,
                      n_palm=state.n_palm)
+        # q_e: the joints whose kinematics e_p compares with this period's reference; q_r:
+        # the commanded joints, one integration step on (the case evaluator's Fig. 5.6)
         info = {"clik_error": e_p, "h": h, "h_a": h_a, "h_comp": h_comp,
                 "p_d": target.p, "quat_d": target.quat, "p_r": ref.p, "quat_r": ref.quat,
-                "p_a": p_a, "quat_a": mat_to_quat(R_a), "f_cE": f_c, "q_r": out.q_r}
+                "p_a": p_a, "quat_a": mat_to_quat(R_a), "f_cE": f_c, "q_r": out.q_r,
+                "q_e": q_r}
         return state._replace(ref=ref, clik=xi, vdot_r=vdot_r), out, info
 
     # --- joint tracking -------------------------------------------------------------------

@@ -33,6 +33,20 @@ collisions); the human push/pull acts at the handle site (:func:`human_wrench`, 
 engine through ``xfrc_applied``). The table is a horizontal plane just above the object's bottom
 at the end of the 5.2 trajectory (-0.5 m along z, +0.3 m along x), so the final press happens.
 Collisions: pads-object and object-table only.
+
+Creep of the held object: MuJoCo's friction is soft. A friction row of an elliptic cone with
+regulariser R (``(1 - d)/d`` times the contact's inverse weight, divided by ``impratio``) and
+reference acceleration ``-B v`` (``B = 2 / (dmax timeconst)``) carries a force f only while its
+contact slips at ``v = R f / B``, so the object's weight, shared by the three pads, makes it
+creep down through the grasp at about ``R m g / (3 B)`` however well the normal forces are
+regulated. With solimp d0 = 0.99 (R = 0.257, B = 1001 1/s) that is 0.34 mm/s predicted, 0.36
+mm/s measured under the chapter 5 controller (8.6 mm over the 24 s grasp of 5.2; fingers and
+forces steady to 1e-4 rad and 1e-3 N); the measured rate follows R (d0 = 0.997: 0.100
+predicted, 0.111 measured; impratio 2: 0.168, 0.184; d0 = 0.998: 0.067, 0.074), so the
+default is d0 = 0.998 (1.8 mm over the grasp). Stiffer friction does not hold: d0 = 0.999 or
+impratio = 4 lets the object roll and slide out of balance in the grasp (13 and 43 mm in
+10 s, a pad force down to 0.3 N); more solver iterations do not change that, and MJX has no
+noslip solver.
 """
 
 from __future__ import annotations
@@ -95,8 +109,10 @@ DEFAULTS: dict = {
     "pad": {"stiffness": 2000.0, "damping": 20.0, "rest_length": 0.015, "radius": 0.006,
             "mass": 0.02},
     "friction": 1.0,
+    # pad-object pairs; solimp d0 sets the creep of the held object under soft friction (see
+    # the module notes): 0.99 crept 0.36 mm/s, 0.998 creeps 0.074 mm/s, 0.999 loses the grasp
     "contact": {"condim": 3, "solref": [0.002, 1.0],
-                "solimp": [0.99, 0.999, 0.0005, 0.5, 2.0], "margin": 0.0},
+                "solimp": [0.998, 0.999, 0.0005, 0.5, 2.0], "margin": 0.0},
     "handle_box": {
         "mass": 0.4,
         "half_size": [None, 0.05, 0.06],  # along the grasp axis (set by the grasp), y, z
