@@ -131,6 +131,11 @@ def test_evaluator_reports_the_known_errors_of_a_synthetic_trajectory(setup):
     # (the reference also carries the compliant F/K along x during the push)
     assert w["clik_error_reference_max_m"] == pytest.approx(
         np.sqrt((F / 500.0) ** 2 + 1e-6).max(), abs=1e-9)
+    # the palm stands at the desired pose, so it trails the reference by -(F/K, 0, 1 mm)
+    wt = w["wrist_tracking_error"]["grasp"]
+    assert wt["z"]["mean"] == pytest.approx(-1e-3, abs=1e-9) and wt["ox"]["max_abs"] < 1e-9
+    assert w["compliance"]["palm_tracking_max_abs_m"] == pytest.approx(
+        np.abs(F).max() / 500.0, rel=1e-9)
     # compliance: the reference moves F/K along the push; the prediction knows K = 500 N/m
     c = w["compliance"]
     assert c["compliance_reference_m_per_N"] == pytest.approx(1 / 500.0, rel=1e-9)

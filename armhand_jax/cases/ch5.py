@@ -27,6 +27,7 @@ Quantities (world = WAM base frame; per world, and summarised over worlds):
   Reported twice: against the planned object pose (5.9 as printed: it contains the
   compliant displacement of the impedance reference) and against the impedance reference
   (the inverse-kinematics error proper, what the CLIK drives to zero);
+* the wrist's tracking of the impedance reference (measured palm - reference), per axis;
 * the wrist wrench h_a (Fig. 5.5; the wrench the hand exerts on the arm, about the palm
   origin, world axes) and the interaction wrench fed to the filter (masked);
 * compliance: along the human's push direction, the impedance reference's displacement
@@ -339,6 +340,10 @@ def evaluate_world(traj: Mapping, w: int, setup, task: Mapping) -> dict:
         out["plan_mismatch_rad"] = float(2 * np.arcsin(np.clip(np.linalg.norm(
             quat_error(q_od_c, q_od), axis=1), 0, 1)).max())
         p_or_ref, q_or_ref = _compose(pr_a, qr_a, r_rel, qr0)   # impedance reference
+        # the joint-space tracking of the reference: measured palm - reference palm
+        e_track = np.concatenate([p_a - pr_a, quat_error(q_a, qr_a)], axis=1)
+        out["wrist_tracking_error"] = {k: _axes(e_track, sel[k], ("x", "y", "z", "ox", "oy",
+                                                                   "oz")) for k in PHASES}
         q_e = info.get("arm.q_e", info.get("arm.q_r"))
         if q_e is not None:  # CLIK error (Fig. 5.6): FK of the planned joints
             pe_a, qe_a = palm_poses(setup, q_e)
@@ -380,6 +385,7 @@ def evaluate_world(traj: Mapping, w: int, setup, task: Mapping) -> dict:
             win = (t >= hum["t_start"]) & (t <= hum["t_end"])
             x_ref = (pr_a - pd_a) @ d
             x_obj = (p_o - p_od) @ d
+            x_palm = (p_a - pr_a) @ d      # the arm's tracking of the reference
             # the push the filter saw along d: h is the held system's wrench on its
             # environment (after compensation and masking), so the human's force is -h
             F_seen = -info["arm.h"][:, :3] @ d if "arm.h" in info else None
@@ -388,6 +394,7 @@ def evaluate_world(traj: Mapping, w: int, setup, task: Mapping) -> dict:
             if win.any():
                 c["reference_disp_max_abs_m"] = float(np.abs(x_ref[win]).max())
                 c["object_disp_max_abs_m"] = float(np.abs(x_obj[win] - x_obj[win][0]).max())
+                c["palm_tracking_max_abs_m"] = float(np.abs(x_palm[win] - x_palm[win][0]).max())
                 if F_seen is not None:
                     c["sensed_force_rms_error_N"] = float(np.sqrt(np.mean(
                         (F_seen[win] - F[win]) ** 2)))
