@@ -21,8 +21,9 @@ world:
     pad: {stiffness: 1000.0, damping: 20.0, rest_length: 0.0245}   # 3.2.4
 sim:
   # 3.2.4: Runge-Kutta at 0.2 ms. Here semi-implicit Euler at 0.1 ms with the controller every
-  # step: K_P = 2e5 on the light fingertips needs omega T < 2, which 0.2 ms (or a 1 kHz
-  # controller) breaks (the run diverges within 10 ms).
+  # step: K_P = 2e5 on the light fingertips needs omega T < 2 (with 0.2 ms steps and the
+  # controller at 1 kHz the run diverged within 10 ms; parallel_force.from_world notes the
+  # translational rows unstable at 0.2 ms even every step).
   timestep: 0.0001
   iterations: 8         # the light sliding contacts (0.07-0.3 N) need 8 Newton iterations
   ls_iterations: 16

@@ -92,6 +92,8 @@ def test_evaluator_recovers_the_known_quantities_of_a_synthetic_trajectory(world
     mins = []
     for k in range(len(t)):
         d.qpos[w.system.qpos_adr] = q[k]
+        for j in range(4):  # the pads compressed by f_n / k (the slide joints' coordinate)
+            d.qpos[mm.jnt_qposadr[mm.joint(f"pad{j + 1}").id]] = f_n[k, j] / 1000.0
         mujoco.mj_forward(mm, d)
         p = np.array([d.geom(f"pad{j}_geom").xpos for j in (3, 4)])
         mins.append(np.linalg.norm(p[0] - p[1]))

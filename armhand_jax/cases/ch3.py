@@ -83,10 +83,12 @@ def switch_events(t: np.ndarray, active: np.ndarray) -> list[dict]:
     return events
 
 
-def pad_frames(system, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def pad_frames(system, q: np.ndarray, compression: np.ndarray | None = None
+               ) -> tuple[np.ndarray, np.ndarray]:
     """Per record, the world positions (T, N, 3) of the pad sphere centres (geoms
     ``pad{j}_geom``; the tip sites where a world has none) and the pad axes (T, N, 3) (the tip
-    sites' z axes) for joints q (T, n), by MuJoCo C."""
+    sites' z axes) for joints q (T, n) and pad compressions dl (T, N) (slide joints ``pad{j}``;
+    0 if None), by MuJoCo C."""
     import mujoco
 
     m = system.mj_model
@@ -94,11 +96,18 @@ def pad_frames(system, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     sites = [f.tip_site_id for f in system.fingers]
     geoms = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, f"pad{j + 1}_geom")
              for j in range(len(sites))]
+    pads = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, f"pad{j + 1}")
+            for j in range(len(sites))]
+    pad_adr = [int(m.jnt_qposadr[i]) if i >= 0 else -1 for i in pads]
     pos = np.zeros((q.shape[0], len(sites), 3))
     axis = np.zeros_like(pos)
     for k in range(q.shape[0]):
         d.qpos[:] = m.qpos0
         d.qpos[system.qpos_adr] = q[k]
+        if compression is not None:
+            for j, a in enumerate(pad_adr):
+                if a >= 0:
+                    d.qpos[a] = compression[k, j]
         mujoco.mj_kinematics(m, d)
         pos[k] = [d.geom_xpos[g] if g >= 0 else d.site_xpos[s] for g, s in zip(geoms, sites,
                                                                                    strict=True)]
@@ -140,7 +149,8 @@ def world_quantities(cfg, traj: Mapping, setup, w: int) -> dict:
     ang = _planar_angle(np.asarray(traj["object_quat"][w], dtype=float))
     pose = np.stack([pos[:, 0], pos[:, 2], ang], axis=-1)
     f_n = np.asarray(traj["normal_force"][w], dtype=float)
-    tips, axes = pad_frames(system, q)
+    k_pad = float(setup.world.meta["pad"]["stiffness"])
+    tips, axes = pad_frames(system, q, f_n / k_pad)  # pads compressed by k dl = f_n
     pairs = [(i, j) for i in range(N) for j in range(i + 1, N)]
     dist = np.stack([np.linalg.norm(tips[:, i] - tips[:, j], axis=-1) for i, j in pairs], -1)
     obj = setup.world.meta["object"]
