@@ -49,19 +49,42 @@ nominal:                      # 4.2: 90 % link masses, 95 % object mass and iner
   link_length: [1.0, 1.0, 0.95, 1.0, 1.0, 1.0, 1.05]
 randomize:
   enabled: false
-controller: pd_hold
-thesis_controller:
+controller:
   name: object_impedance      # issue 5: (4.1)-(4.7)
+  # Thesis gains of 4.2 where they work in this world; the changes, each with its reason
+  # (CPU MuJoCo runs of this config, noise and nominal mismatch on):
   params:
     M_d: 1.0                  # M_d = I_4
     K_d: 900.0                # K_d = 900 I_4
     K_pf: 800.0               # K_pf = 800 I_4
-    k_fc: 30.0
-    k_fgrad: 30.0             # k_f∇
-    K_v: [120.0, 120.0, 4.0]  # object impedance damping
+    k_fc: 30.0                # read with millimetres (length_unit, see object_impedance)
+    k_fgrad: 30.0             # k_f-nabla, as k_fc
+    # K_v,theta: thesis 4 N m s/rad, tuned for the printed M_o = 10 kg m^2. On the uniform
+    # plate (1.42e-3 kg m^2) it is a rotational pole at K_v/M_o = 2800 1/s, beyond the 1 kHz
+    # control rate and the ~27 1/s finger force loop: the rotation blows up within 20 ms of
+    # the first disturbance. 0.26 = 2 sqrt(k_o M_o), critical damping with the thesis k_o.
+    K_v: [120.0, 120.0, 0.26]
     K_p: 3000.0               # K_p = 3e3 I_2
-    k_o: 12.0                 # rotational stiffness
+    k_o: 12.0                 # rotational stiffness (thesis)
     f_o: 10.0                 # internal force magnitude (4.2.1)
+    # K_q0 (not in the thesis; package default 10): with damping only, the internal motions
+    # of the 7-joint arms integrate the 90 % link-mass mismatch into joint drifts of 3-5
+    # rad/s that kick the grasp after ~0.13 s. A posture spring (null_stiffness, 1/s^2) on the
+    # null space of J_p with K_q0 = 100 1/s (critically damped: 100^2 / 4 = 2500 > 400) keeps
+    # them bounded (holding the optimal grasp: drift 0.45 mm over 0.5 s instead of divergence).
+    K_q0: 100.0
+    null_stiffness: 400.0
+    # w_t of the weighted pseudo-inverse G_W^dagger (2.70), "chosen according to the contact
+    # model": the direct force law (4.6) tracks only normal forces, and with the plain
+    # pseudo-inverse (w_t = 1) about 90 % of a horizontal object force lands in tangential
+    # components nobody tracks (the normals are within 18 deg of vertical), so friction from the
+    # sliding fingers pushes the object 50-70 mm sideways. w_t = 100 puts the wrench on the
+    # normal components.
+    tangential_weight: 100.0
+    trajectory:               # the task's motion, for the controller (4.2.2)
+      displacement: [0.05, 0.10, 0.0]
+      t_start: 0.5
+      t_end: 3.0
 task:
   case: environment
   trajectory:                 # smooth (quintic) point-to-point motion of the object CoG

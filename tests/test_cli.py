@@ -52,7 +52,7 @@ def test_pd_hold_at_the_initial_grasp_commands_the_worlds_holding_controls(tmp_p
     from armhand_jax.config import load_config
 
     assert _simulate(tmp_path, "--duration", "0.005", "--set", "sensors.noise=false",
-                     "--set", "output.plots=false", "--x64") == 0
+                     "--set", "controller=pd_hold", "--set", "output.plots=false", "--x64") == 0
     traj = np.load(tmp_path / "trajectory.npz")
     cfg = load_config(REGRASP)
     w = worlds.build(cfg.world, cfg.sim)

@@ -15,7 +15,10 @@ CONFIGS = ["ch3_dual_arm_box", "ch4_regrasp", "ch4_object_motion", "ch4_environm
 @pytest.mark.parametrize("name", CONFIGS)
 def test_every_shipped_config_loads_and_runs_pd_hold(name):
     cfg = load_config(f"configs/{name}.yaml")
-    assert cfg.controller.name == "pd_hold" and dict(cfg.controller.params) == {}
+    if name.startswith("ch4_"):   # the chapter 4 case studies run their thesis controller
+        assert cfg.controller.name == "object_impedance"
+    else:
+        assert cfg.controller.name == "pd_hold" and dict(cfg.controller.params) == {}
     assert set(cfg) == set(DEFAULTS)
 
 

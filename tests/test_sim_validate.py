@@ -14,7 +14,7 @@ from armhand_jax.sim.validate import compare
 CONFIG = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "configs",
                       "ch4_regrasp.yaml")
 SETS = ["--set", "sensors.noise=false", "--set", "output.log_every=25", "--set",
-        "output.plots=false"]
+        "output.plots=false", "--set", "controller=pd_hold"]
 
 
 @pytest.fixture(scope="module")

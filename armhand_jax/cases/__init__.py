@@ -30,6 +30,7 @@ from armhand_jax.errors import unknown_name
 # task.case -> module path of its evaluator
 CASES: dict[str, str] = {"dual_arm_box": "armhand_jax.cases.ch3"}
 CASES["arm_hand"] = "armhand_jax.cases.ch5"  # chapter 5, thesis 5.2
+CASES.update(dict.fromkeys(("regrasp", "object_motion", "environment"), "armhand_jax.cases.ch4"))
 
 
 def register(case: str, module: str) -> None:

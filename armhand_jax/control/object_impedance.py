@@ -935,6 +935,7 @@ def object_impedance(
         info = dict(info, grasp_cost=U, f_nabla=f_nabla, xi=xi, contact_points=r + obj.p_o,
                     normals=normals, normal_force_desired=f_nd,
                     normal_force_error=f_nd - obs.normal_force, p_od=target.p_od,
+                    quat_od=mat_to_quat(target.R_od),
                     object_position_error=target.p_od - obj.p_o,
                     object_orientation_error=2.0 * jnp.arctan2(safe_norm(eps), jnp.abs(eta)),
                     tau=tau)
