@@ -17,6 +17,8 @@ def test_every_shipped_config_loads_and_runs_pd_hold(name):
     cfg = load_config(f"configs/{name}.yaml")
     if name.startswith("ch4_"):   # the chapter 4 case studies run their thesis controller
         assert cfg.controller.name == "object_impedance"
+    elif name == "ch5_arm_hand":  # and chapter 5 its own (issue 7)
+        assert cfg.controller.name == "wrist_impedance"
     else:
         assert cfg.controller.name == "pd_hold" and dict(cfg.controller.params) == {}
     assert set(cfg) == set(DEFAULTS)
