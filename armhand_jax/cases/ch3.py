@@ -250,7 +250,8 @@ def world_metrics(cfg, traj: Mapping, setup, w: int) -> dict:
              for name in TASKS}
     w_fin = s["w_planned"][-1]
     out.update({
-        "main_task_removed": False,  # the main task is outside the supervisor's stack (3.20)
+        # the main task is outside the supervisor's stack (3.20): it is never removed, and
+        # J~ qdot~_d = G~^T xdot_c holds to this residual through every switch
         "main_residual_max": float(np.abs(s["main_residual"]).max()),
         "stack_history": events,
         "task_removed_at_s": removals,
