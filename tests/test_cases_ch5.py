@@ -149,6 +149,7 @@ def test_evaluator_reports_the_known_errors_of_a_synthetic_trajectory(setup):
     # the press: 3 N down, the reference 1 mm above the desired -> K dz = -0.5 N predicted
     assert w["press"]["interaction_force_z_mean_N"] == pytest.approx(-3.0)
     assert w["press"]["predicted_force_z_N"] == pytest.approx(-0.5, rel=1e-6)
+    assert w["press"]["object_xy_travel_m"] == pytest.approx(0.0, abs=1e-12)  # at rest
     ww = w["wrist_wrench"]["motion"]
     assert ww["fz"]["mean"] == pytest.approx(17.0) and ww["my"]["max_abs"] == pytest.approx(0.02)
     s = r["summary"]["arm_hand"]

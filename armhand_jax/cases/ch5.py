@@ -434,7 +434,10 @@ def evaluate_world(traj: Mapping, w: int, setup, task: Mapping) -> dict:
                      "object_z_error_final_m": float(dp[-1, 2]),
                      "object_xy_speed_max_m_s": float(np.linalg.norm(
                          np.asarray(traj["object_vel"][w])[pr][:, :2], axis=1).max())
-                     if "object_vel" in traj else None}
+                     if "object_vel" in traj else None,
+                     # sliding on the table: horizontal travel through the press phase
+                     "object_xy_travel_m": float(np.linalg.norm(
+                         p_o[pr][-1, :2] - p_o[pr][0, :2]))}
             if gains is not None:
                 Rz = _qmat(qd_a[-1])
                 Kz = float((Rz @ np.diag(gains["K_p"]) @ Rz.T)[2, 2])
@@ -481,7 +484,7 @@ def _headline(w: Mapping) -> dict:
         v = get(("compliance", k))
         if v is not None:
             out[k] = v
-    for k in ("interaction_force_z_mean_N", "predicted_force_z_N"):
+    for k in ("interaction_force_z_mean_N", "predicted_force_z_N", "object_xy_travel_m"):
         v = get(("press", k))
         if v is not None:
             out[f"press_{k}"] = v
