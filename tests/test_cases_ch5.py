@@ -262,3 +262,17 @@ def test_grasp_creep_is_the_soft_friction_regularisation_of_the_pad_contacts(set
     v = np.polyfit(t[late], rel[late, 2], 1)[0]   # palm z points down: creep downwards
     assert v == pytest.approx(v_pred, rel=0.2)
     np.testing.assert_allclose(np.asarray(lg.normal_force)[-1], [5.0, 5.0, 10.0], atol=0.01)
+
+
+def test_summary_over_worlds_gives_mean_and_max(setup):
+    cfg, st = setup
+    traj, _ = _synthetic(cfg, st, dt=0.1)
+    one = ch5.evaluate(cfg, traj, st)["summary"]["arm_hand"]
+    two_traj = {k: (v if k == "t" else np.concatenate([v, v], axis=0)) for k, v in traj.items()}
+    two_traj["normal_force"][1, :, 2] -= 0.5          # world 1: thumb 0.5 N short throughout
+    r = ch5.evaluate(cfg, two_traj, st)
+    assert len(r["worlds"]) == 2
+    s = r["summary"]["arm_hand"]
+    assert s["stiff_y_max_abs_m"]["mean"] == pytest.approx(one["stiff_y_max_abs_m"])
+    e = s["normal_force_error_rms_settled_N"]
+    assert e["max"][2] == pytest.approx(0.5) and e["mean"][2] == pytest.approx(0.25)
