@@ -1,7 +1,7 @@
 """The ``armhand`` command line.
 
     armhand simulate CONFIG [--engine mjx|mujoco] [--worlds N] [--duration S] [--seed K]
-                            [--out DIR] [--set key=value ...]
+                            [--devices N|all] [--out DIR] [--set key=value ...]
     armhand export-xml CONFIG -o FILE [--set key=value ...]
 
 ``simulate`` runs the config's world under its controller for N worlds (randomized when the
@@ -10,6 +10,11 @@ config's ``randomize.enabled``) and writes ``DIR/metrics.json`` (per-world value
 ``normal_force``, ``tau``, ``ctrl``, ``diverged`` and the controller's info as ``info.<key>``;
 worlds first) and PNG plots. A config whose ``task.case`` has an evaluator in
 :mod:`armhand_jax.cases` gets that case study's metrics and figures too.
+
+On MJX the worlds are split over ``--devices`` (default: all) with
+:mod:`armhand_jax.parallel`; a world count the device count does not divide is padded with
+copies of the last world, run and dropped, so the outputs do not depend on the device count.
+
 ``export-xml`` writes the world's MJCF (with its grasp keyframe) for MuJoCo's viewer.
 
 Subcommands live in a registry: :func:`register_command` adds one in code, and
@@ -81,6 +86,10 @@ def _add_simulate(p: argparse.ArgumentParser) -> None:
     p.add_argument("--fast-compile", action="store_true",
                    help="XLA backend optimisation off: about half the compile time, slower "
                         "steps (for short CPU runs)")
+    p.add_argument("--devices", default="all", metavar="N|all",
+                   help="MJX: split the worlds over the first N devices (default: all); a "
+                        "world count that N does not divide is padded with copies of the last "
+                        "world, which are run and dropped")
 
 
 def _load(args) -> Any:
@@ -205,6 +214,10 @@ def _run_simulate(args) -> int:
 
     if args.x64:
         jax.config.update("jax_enable_x64", True)
+    if args.engine == "mjx":
+        from armhand_jax.parallel import initialize_distributed
+
+        initialize_distributed()  # several hosts: JAX_COORDINATOR_ADDRESS etc. (README)
     from armhand_jax.sim import randomize as rnd
     from armhand_jax.sim import world_keys
     from armhand_jax.sim.setup import from_config
@@ -235,22 +248,36 @@ def _run_simulate(args) -> int:
     timing: dict[str, Any] = {"setup_s": setup_s}
 
     if args.engine == "mjx":
+        import functools
+
+        from armhand_jax import parallel
+
+        mesh = parallel.device_mesh(args.devices)
+        n_dev = mesh.size
+        # pad the world batch to a multiple of the device count (copies of the last world)
+        params, models_p, keys_p = parallel.place(
+            (st.params, *parallel.pad_worlds((models, keys), (axes, 0), n_dev)),
+            (None, axes, 0), mesh)
+        timing["devices"] = n_dev
+        timing["padded_worlds"] = parallel.padded_size(W, n_dev)
         chunk = min(args.chunk or 50, n_rec)
         n_chunks = -(-n_rec // chunk)
-        init = eng.batched_init(model_axes=axes)
-        run = eng.batched_run(chunk, model_axes=axes)
+        init = jax.jit(parallel.map_worlds(eng.init, mesh, (None, axes, None, None, 0)))
+        run = jax.jit(parallel.map_worlds(functools.partial(eng.run, n_logs=chunk), mesh,
+                                          (None, axes, 0, None)))
+        models = models_p
         t0 = time.perf_counter()
-        carry = init(st.params, models, q0, qv0, keys)
+        carry = init(params, models, q0, qv0, keys_p)
         jax.block_until_ready(carry)
         opts = FAST_COMPILE if args.fast_compile else None
-        run_c = run.lower(st.params, models, carry, 0).compile(compiler_options=opts)
+        run_c = run.lower(params, models, carry, 0).compile(compiler_options=opts)
         timing["compile_s"] = time.perf_counter() - t0
         logs = []
         t1 = time.perf_counter()
         with _progress(n_chunks, "simulate (mjx)", args.no_progress) as bar:
             for i in range(n_chunks):
-                carry, lg = run_c(st.params, models, carry, i * chunk * eng.ticks_per_log)
-                logs.append(jax.tree_util.tree_map(np.asarray, lg))
+                carry, lg = run_c(params, models, carry, i * chunk * eng.ticks_per_log)
+                logs.append(jax.tree_util.tree_map(lambda x: x[:W], parallel.to_host(lg)))
                 bar.update(1)
         jax.block_until_ready(carry)
         timing["run_s"] = time.perf_counter() - t1
@@ -274,7 +301,9 @@ def _run_simulate(args) -> int:
     traj = _log_dict(log, n_rec)
     # diverged in the logs is the flag at the start of a record; include the final state's
     if args.engine == "mjx":
-        traj["diverged"][:, -1] |= np.asarray(carry.diverged)
+        traj["diverged"][:, -1] |= parallel.to_host(carry.diverged)[:W]
+        if jax.process_index() != 0:  # several hosts: the first one writes the outputs
+            return 0
     np.savez_compressed(os.path.join(out, "trajectory.npz"), **traj)
 
     nf = traj["normal_force"].shape[-1]
@@ -303,6 +332,7 @@ def _run_simulate(args) -> int:
         "noise": bool(st.sensors.noise.enabled),
         "randomized": st.randomize is not None,
         "device": str(jax.devices()[0]) if args.engine == "mjx" else "cpu (MuJoCo C)",
+        "devices": timing.get("devices", 1),
         "x64": bool(jax.config.jax_enable_x64),
         "timing": timing,
         "worlds": per_world,

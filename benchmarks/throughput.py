@@ -19,10 +19,16 @@ chapter 5 world, ``configs/ch5_arm_hand.yaml``), under ``pd_hold`` with sensor n
   throughput at the largest batch and the MJX-vs-MuJoCo agreement of one world over 0.5 s
   with noise off (object position and normal-force deviation).
 
+The mjx and grad batches are split over ``--devices`` (default: all local devices, with
+:mod:`armhand_jax.parallel`; a batch the device count does not divide is padded with copies of
+its last world, and only the real worlds are counted); several values sweep the device count,
+each row carrying its ``devices``.
+
 Prints a table and writes every number with device, date and command to ``--json``.
 
     python benchmarks/throughput.py --quick --json /tmp/quick.json        # CPU smoke run
     python benchmarks/throughput.py --batch 1024 4096 16384 65536 --json results.json
+    python benchmarks/throughput.py --devices 1 2 4 8 --skip physics cpu iterations --json s.json
 """
 
 from __future__ import annotations
@@ -62,31 +68,44 @@ def _median_time(fn, repeats):
 
 
 # ----------------------------------------------------------------------------------------------
-def bench_mjx(st, batch, periods, repeats):
-    """Closed-loop MJX: world-steps/s at one batch size (compile apart)."""
+def _mesh(devices):
+    from armhand_jax import parallel
+
+    return parallel.device_mesh(devices)
+
+
+def bench_mjx(st, batch, periods, repeats, devices=1):
+    """Closed-loop MJX: world-steps/s at one batch size (compile apart), the worlds split over
+    ``devices`` (a batch they do not divide is padded; only the ``batch`` real worlds count)."""
     import jax
     import numpy as np
 
+    from armhand_jax import parallel
     from armhand_jax.sim import world_keys
 
+    mesh = _mesh(devices)
     eng = st.engine
     chunk = max(1, periods)
     keys = world_keys(0, batch)
     models, axes = st.models(batch, 0)
+    params, models, keys = parallel.place(
+        (st.params, *parallel.pad_worlds((models, keys), (axes, 0), mesh.size)), (None, axes, 0),
+        mesh)
     q0 = np.asarray(st.world.qpos0)
-    init = eng.batched_init(model_axes=axes)
-    carry = jax.block_until_ready(init(st.params, models, q0, None, keys))
-    run = jax.jit(eng.batched_run(chunk, model_axes=axes, jit=False))
+    init = jax.jit(parallel.map_worlds(eng.init, mesh, (None, axes, None, None, 0)))
+    carry = jax.block_until_ready(init(params, models, q0, None, keys))
+    run = jax.jit(parallel.map_worlds(functools.partial(eng.run, n_logs=chunk), mesh,
+                                      (None, axes, 0, None)))
     t0 = time.perf_counter()
-    comp = run.lower(st.params, models, carry, 0).compile()
+    comp = run.lower(params, models, carry, 0).compile()
     compile_s = time.perf_counter() - t0
-    out = comp(st.params, models, carry, 0)  # warm-up
+    out = comp(params, models, carry, 0)  # warm-up
     jax.block_until_ready(out)
-    div = int(np.asarray(out[0].diverged).sum())
-    t = _median_time(lambda: comp(st.params, models, carry, 0), repeats)
+    div = int(np.asarray(out[0].diverged)[:batch].sum())
+    t = _median_time(lambda: comp(params, models, carry, 0), repeats)
     steps = batch * chunk * eng.ticks_per_log
-    return {"batch": batch, "steps_per_world": chunk * eng.ticks_per_log, "compile_s": compile_s,
-            "run_s": t, "world_steps_per_s": steps / t, "diverged": div}
+    return {"batch": batch, "devices": mesh.size, "steps_per_world": chunk * eng.ticks_per_log,
+            "compile_s": compile_s, "run_s": t, "world_steps_per_s": steps / t, "diverged": div}
 
 
 def bench_physics(st, batch, steps, repeats):
@@ -182,23 +201,30 @@ def bench_cpu(st, config, overrides, periods, workers, worlds_per_worker):
 
 
 # ----------------------------------------------------------------------------------------------
-def bench_grad(st, batch, seconds, repeats):
-    """Gradient of a rollout loss (final object position error) w.r.t. the pd_hold gains."""
+def bench_grad(st, batch, seconds, repeats, devices=1):
+    """Gradient of a rollout loss (final object position error) w.r.t. the pd_hold gains, the
+    worlds split over ``devices`` (the mean and its gradient reduced across them by XLA)."""
     import jax
     import jax.numpy as jnp
     import numpy as np
 
+    from armhand_jax import parallel
     from armhand_jax.sim import world_keys
 
+    mesh = _mesh(devices)
     eng = st.engine
     n = eng.n_logs_for(seconds)
     keys = world_keys(0, batch)
     models, axes = st.models(batch, 0)
+    models, keys = parallel.place(parallel.pad_worlds((models, keys), (axes, 0), mesh.size),
+                                  (axes, 0), mesh)
     q0 = np.asarray(st.world.qpos0)
-    f = eng.batched(n, model_axes=axes, jit=False)
+    f = parallel.map_worlds(functools.partial(eng.rollout, n_logs=n), mesh,
+                            (None, axes, None, None, 0))
 
     def loss(params):
         carry, log = f(params, models, q0, None, keys)
+        carry, log = jax.tree_util.tree_map(lambda x: x[:batch], (carry, log))  # real worlds
         err = log.object_pos[:, -1] - log.object_pos[:, 0]
         per = jnp.sum(err * err, axis=-1)
         return jnp.mean(jnp.where(carry.diverged, 0.0, per))
@@ -216,16 +242,19 @@ def bench_grad(st, batch, seconds, repeats):
     except Exception:  # noqa: BLE001 - not every backend reports it
         temp = None
     v, grads = comp(st.params)
+    per_dev = -(-batch // mesh.size)
     jax.block_until_ready(grads)
     finite = bool(all(np.all(np.isfinite(np.asarray(x))) for x in jax.tree_util.tree_leaves(grads)))
     t = _median_time(lambda: comp(st.params), repeats)
     stats = dev.memory_stats() or {}
     peak = stats.get("peak_bytes_in_use")
     base = stats0.get("bytes_in_use", 0)
-    return {"batch": batch, "seconds": n * eng.ticks_per_log * eng.dt, "compile_s": compile_s,
+    return {"batch": batch, "devices": mesh.size, "seconds": n * eng.ticks_per_log * eng.dt,
+            "compile_s": compile_s,
             "grad_s": t, "finite": finite, "loss": float(v),
-            "peak_bytes_per_world": None if peak is None else (peak - base) / batch,
-            "temp_bytes_per_world": None if temp is None else temp / batch}
+            # device 0's figures (per device under SPMD) over the worlds one device holds
+            "peak_bytes_per_world": None if peak is None else (peak - base) / per_dev,
+            "temp_bytes_per_world": None if temp is None else temp / per_dev}
 
 
 def bench_iterations(config, iterations, batch, periods, repeats, agree_s):
@@ -292,9 +321,21 @@ def main(argv=None) -> dict:
     ap.add_argument("--skip", nargs="*", default=[],
                     choices=["mjx", "physics", "cpu", "grad", "iterations"])
     ap.add_argument("--json", default=None, help="write the results here")
+    ap.add_argument("--devices", nargs="+", default=["all"], metavar="N|all",
+                    help="split the mjx and grad batches over the first N devices (default: "
+                         "all); several values sweep the device count (scaling)")
     a = ap.parse_args(argv)
 
     import jax
+
+    from armhand_jax import parallel
+    from armhand_jax.errors import ArmhandError
+
+    parallel.initialize_distributed()
+    try:
+        devs = [parallel.device_mesh(d).size for d in a.devices]
+    except ArmhandError as e:
+        ap.error(str(e))
 
     if a.x64:
         jax.config.update("jax_enable_x64", True)
@@ -311,6 +352,7 @@ def main(argv=None) -> dict:
     res = {"date": datetime.datetime.now().isoformat(timespec="seconds"),
            "command": " ".join([os.path.basename(sys.executable), *sys.argv]),
            "device": str(jax.devices()[0]), "device_kind": jax.devices()[0].device_kind,
+           "n_devices": len(jax.devices()), "devices_swept": devs,
            "jax": jax.__version__, "host": platform.node(), "cpu_count": os.cpu_count(),
            "x64": bool(jax.config.jax_enable_x64), "worlds": {}}
     import mujoco
@@ -329,9 +371,9 @@ def main(argv=None) -> dict:
                                    "control_period_s": st.engine.control_period,
                                    "iterations": int(st.plant.mj_model.opt.iterations)}
         if "mjx" not in a.skip:
-            r["mjx"] = [bench_mjx(st, b, periods, a.repeats) for b in batches]
+            r["mjx"] = [bench_mjx(st, b, periods, a.repeats, d) for d in devs for b in batches]
             _table(f"{name}: closed loop, MJX ({res['device']})", r["mjx"],
-                   ["batch", "compile_s", "run_s", "world_steps_per_s", "diverged"])
+                   ["devices", "batch", "compile_s", "run_s", "world_steps_per_s", "diverged"])
             save()
         if "physics" not in a.skip:
             steps = periods * st.engine.substeps
@@ -346,9 +388,9 @@ def main(argv=None) -> dict:
                    ["single_thread_world_steps_per_s", "workers", "pool_world_steps_per_s"])
             save()
         if "grad" not in a.skip:
-            r["grad"] = [bench_grad(st, b, gsec, a.repeats) for b in gbatch]
+            r["grad"] = [bench_grad(st, b, gsec, a.repeats, d) for d in devs for b in gbatch]
             _table(f"{name}: gradient of a {gsec} s rollout", r["grad"],
-                   ["batch", "compile_s", "grad_s", "finite", "peak_bytes_per_world",
+                   ["devices", "batch", "compile_s", "grad_s", "finite", "peak_bytes_per_world",
                     "temp_bytes_per_world"])
             save()
         if "iterations" not in a.skip:

@@ -58,6 +58,34 @@ def test_loop_reduces_a_quadratic_and_records_history(tmp_path):
     np.testing.assert_allclose(params["params"]["k"], np.asarray(res.params["k"]))
 
 
+def test_an_annealed_temperature_reaches_the_loss_and_resumes_with_the_run(tmp_path):
+    """With a schedule the loss gets T_i as a third argument (one compilation for all i), the
+    history records it, and a run stopped and resumed sees the same temperatures and ends at
+    the same params as an uninterrupted one."""
+    from armhand_jax.tune.anneal import temperature_schedule
+
+    seen = []
+
+    def loss(p, key, T):
+        jax.debug.callback(lambda t: seen.append(float(t)), T)
+        # a relaxed objective whose minimiser moves with T (as a smoothed threshold does)
+        return jnp.sum((p["k"] - 1.0 - T) ** 2), {}
+
+    sched = temperature_schedule(1.0, 0.01, 6)
+    full = run(loss, {"k": jnp.array(3.0)}, {"k": "identity"}, iterations=6, progress=False,
+               temperature=sched)
+    np.testing.assert_allclose([h["temperature"] for h in full.history], np.geomspace(1, .01, 6))
+    np.testing.assert_allclose(seen, np.geomspace(1.0, 0.01, 6))
+    d = str(tmp_path)
+    run(loss, {"k": jnp.array(3.0)}, {"k": "identity"}, iterations=6, progress=False,
+        temperature=sched, out_dir=d, checkpoint_every=2, stop_after=4)
+    res = run(loss, {"k": jnp.array(3.0)}, {"k": "identity"}, iterations=6, progress=False,
+              temperature=sched, out_dir=d, checkpoint_every=2, resume=True)
+    assert res.resumed_from == 4
+    np.testing.assert_array_equal(np.asarray(res.params["k"]), np.asarray(full.params["k"]))
+    assert [h["temperature"] for h in res.history] == [h["temperature"] for h in full.history]
+
+
 def test_nonfinite_gradients_are_zeroed_and_nonfinite_losses_make_no_update():
     def loss(p, key):
         # a "diverged world" whose NaN reaches the gradient but is masked out of the loss value

@@ -41,6 +41,7 @@ def _log(T=5, N=4, n=14):
     z = jnp.zeros
     return Log(t=t, q=z((T, n)), qd=z((T, n)), object_pos=z((T, 3)), object_quat=z((T, 4)),
                object_vel=z((T, 6)), normal_force=z((T, N)), tau=2.0 * jnp.ones((T, n)),
+               ctrl=z((T, n)),
                diverged=z(T, bool), info=info)
 
 
@@ -60,3 +61,13 @@ def test_a_zero_weight_removes_its_term():
     loss, terms = per_world_loss(_log(), s["loss"])
     assert "effort" not in terms and "grasp_cost" not in terms
     np.testing.assert_allclose(float(loss), 9.0)
+
+
+def test_joint_term_is_off_by_default_and_one_at_its_scale():
+    log = _log()
+    log = log._replace(info={**log.info, "joint_error": 1e-2 * jnp.ones((5, 1))})
+    assert "joint" not in per_world_loss(log, tune_settings({})["loss"])[1]
+    s = tune_settings({"tune": {"loss": {"joint": {"weight": 2.0}}}})
+    loss, terms = per_world_loss(log, s["loss"])
+    np.testing.assert_allclose(float(terms["joint"]), 1.0)
+    np.testing.assert_allclose(float(loss), 9.0 + 0.25 + 1e-3 * 56 + 2.0)

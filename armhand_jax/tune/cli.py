@@ -1,9 +1,10 @@
 """``armhand tune`` and ``armhand validate``.
 
     armhand tune CONFIG [--worlds N] [--iterations K] [--duration S] [--start-scale F]
-                        [--out DIR] [--resume] [--set key=value ...] [--x64] [--no-progress]
+                        [--devices N|all] [--out DIR] [--resume] [--set key=value ...] [--x64]
+                        [--no-progress]
     armhand validate CONFIG --params FILE [--worlds N] [--duration S] [--engine both|mjx|mujoco]
-                        [--out DIR] [--set key=value ...] [--x64]
+                        [--devices N|all] [--out DIR] [--set key=value ...] [--x64]
 
 ``tune`` optimises the controller gains named by the config's ``tune`` section (see
 :mod:`armhand_jax.tune.task`) by gradient through batched MJX rollouts (adam, clipping,
@@ -38,6 +39,10 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--duration", type=float, default=None, help="rollout length, s")
     p.add_argument("--out", default=None, help="output folder")
     p.add_argument("--x64", action="store_true", help="float64 throughout")
+    p.add_argument("--devices", default="all", metavar="N|all",
+                   help="split the MJX worlds over the first N devices (default: all); a world "
+                        "count N does not divide is padded with copies of the last world, "
+                        "which are run and left out of the loss")
 
 
 def _load(args):
@@ -77,6 +82,10 @@ def _tune(args) -> int:
 
     if args.x64:
         jax.config.update("jax_enable_x64", True)
+    from armhand_jax import parallel
+
+    parallel.initialize_distributed()  # several hosts: the usual environment (README)
+    mesh = parallel.device_mesh(args.devices)
     from armhand_jax.tune import default_optimizer, run
     from armhand_jax.tune.task import build, params_to_json
 
@@ -87,11 +96,11 @@ def _tune(args) -> int:
     task = build(cfg)
     s = task.settings
     spec = {k: "identity" for k in task.start}
-    res = run(task.loss_fn(), task.start, spec, iterations=int(s["iterations"]),
+    res = run(task.loss_fn(mesh=mesh), task.start, spec, iterations=int(s["iterations"]),
               seed=int(s["seed"]),
               optimizer=default_optimizer(float(s["learning_rate"]), float(s["clip"])),
               out_dir=out, checkpoint_every=int(s["checkpoint_every"]), resume=args.resume,
-              progress=not args.no_progress)
+              progress=not args.no_progress, temperature=task.schedule())
     wall = time.perf_counter() - t0
     with open(os.path.join(out, "params.json")) as f:
         pj = json.load(f)
@@ -105,7 +114,8 @@ def _tune(args) -> int:
     with open(os.path.join(out, "tune.json")) as f:
         tj = json.load(f)
     hist = tj["history"]
-    tj.update({"device": str(jax.devices()[0]), "n_worlds": int(s["worlds"]),
+    tj.update({"device": str(jax.devices()[0]), "devices": mesh.size,
+               "n_worlds": int(s["worlds"]),
                "duration_s": float(s["duration"]), "total_wall_time_s": wall,
                "finite_gradient_fraction": float(np.mean(
                    [h["nonfinite_grad_entries"] == 0 for h in hist])) if hist else None,
@@ -161,6 +171,10 @@ def _validate(args) -> int:
 
     if args.x64:
         jax.config.update("jax_enable_x64", True)
+    from armhand_jax import parallel
+
+    parallel.initialize_distributed()
+    mesh = parallel.device_mesh(args.devices) if args.engine != "mujoco" else None
     from armhand_jax.sim import randomize as rnd
     from armhand_jax.sim.validate import run_mujoco
     from armhand_jax.tune.task import build, params_from_json, per_world_loss
@@ -184,12 +198,13 @@ def _validate(args) -> int:
     report = {"config": os.path.abspath(args.config), "params": os.path.abspath(args.params),
               "worlds": W, "seed": seed, "duration_s": float(s["duration"]), "engines": {}}
     if args.engine in ("both", "mjx"):
-        run = jax.jit(task.rollout_fn(W, seed))
+        run = jax.jit(task.rollout_fn(W, seed, mesh=mesh))
         res = {}
         for label, sub in sets.items():
             losses, div, terms, log = run(task.full_params(sub), key)
-            res[label] = _metrics(losses, div, terms, jax.tree.map(np.asarray, log))
+            res[label] = _metrics(losses, div, terms, parallel.to_host(log))
         report["engines"]["mjx"] = res
+        report["mjx_devices"] = mesh.size
     if args.engine in ("both", "mujoco"):
         st = task.setup
         models, axes = st.models(W, seed)

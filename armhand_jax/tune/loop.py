@@ -94,6 +94,7 @@ def run(
     resume: bool = False,
     progress: bool = True,
     stop_after: int | None = None,
+    temperature: Callable[[int], float] | None = None,
 ) -> TuneResult:
     """Tune ``params0`` for ``iterations`` steps of ``optimizer`` (default adam + clipping).
 
@@ -105,6 +106,9 @@ def run(
       out_dir: where ``checkpoint.pkl``, ``params.json`` and ``tune.json`` go (None: nowhere).
       resume: continue from ``out_dir/checkpoint.pkl`` if present.
       stop_after: end (as if interrupted, after checkpointing) once this iteration is reached.
+      temperature: an annealing schedule ``i -> T_i`` (:mod:`armhand_jax.tune.anneal`); with
+        one, ``loss_fn`` is called as ``loss_fn(params, key, T)`` (T a traced scalar: one
+        compilation for the whole schedule) and T is recorded in the history.
     """
     if iterations < 0:
         raise ConfigError(f"tune.iterations must be >= 0, got {iterations}")
@@ -132,8 +136,10 @@ def run(
         history = ck["history"]
         start = resumed = ck["iteration"]
 
-    def objective(raw_p, key):
-        return loss_fn(constrain(raw_p, transform_spec), key)
+    def objective(raw_p, key, T):
+        if temperature is None:
+            return loss_fn(constrain(raw_p, transform_spec), key)
+        return loss_fn(constrain(raw_p, transform_spec), key, T)
 
     grad_fn = jax.jit(jax.value_and_grad(objective, has_aux=True))
 
@@ -167,11 +173,14 @@ def run(
     for it in range(start, iterations):
         t0 = time.perf_counter()
         key = jax.random.fold_in(base, it)
-        (loss, aux), grads = grad_fn(raw, key)
+        T = 0.0 if temperature is None else float(temperature(it))
+        (loss, aux), grads = grad_fn(raw, key, jnp.asarray(T))
         raw, opt_state, gnorm, n_bad = apply(raw, opt_state, grads, loss)
         loss = float(loss)
         rec = {"iteration": it, "loss": loss, "grad_norm": float(gnorm),
                "nonfinite_grad_entries": int(n_bad), "wall_time_s": time.perf_counter() - t0}
+        if temperature is not None:
+            rec["temperature"] = T
         rec.update({k: float(v) for k, v in aux.items()})
         history.append(rec)
         if bar is not None:

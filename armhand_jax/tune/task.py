@@ -13,19 +13,22 @@ The ``tune`` section of a config (all keys optional; defaults in :data:`TUNE_DEF
       checkpoint_every: 5
       seed: 0                 # training worlds and noise; held-out validation uses seed + 1000
       validate_worlds: 4
+      temperature: null       # {start: 1.0, end: 0.01, schedule: geometric}: relaxed switches
+                              # annealed over the run (armhand_jax.tune.anneal); validation: hard
       loss:                   # per-world loss = sum of weight * term (each term is 1 at its scale)
         position: {weight: 1.0, scale: 1.0e-3}    # mean |p_od - p_o|^2 / scale^2   (m)
         orientation: {weight: 1.0, scale: 1.0e-2} # mean angle^2 / scale^2         (rad)
         force: {weight: 1.0, scale: 0.1}          # mean normal-force error^2 / scale^2  (N)
         grasp_cost: {weight: 1.0}                 # U(final) / U(initial), (4.8)
         effort: {weight: 1.0e-3, scale: 1.0}      # mean |tau|^2 / scale^2          (N m)
+        joint: {weight: 0.0, scale: 1.0e-2}       # mean |q_ref - q|^2 / scale^2    (rad)
 
 The terms are read from the controller's ``info`` in the rollout log
 (``object_position_error``, ``object_orientation_error``, ``normal_force_error``,
-``grasp_cost``) and the log's ``tau``; a term whose info is absent is skipped, and a weight of 0
-switches a term off. The loss of a batch is the mean over the worlds that did not diverge
-(double-``where``), so a diverged world reaches neither the loss nor its gradient; the number
-of diverged worlds is reported.
+``grasp_cost``, and ``joint_error`` of the joint-space controllers) and the log's ``tau``; a
+term whose info is absent is skipped, and a weight of 0 switches a term off. The loss of a
+batch is the mean over the worlds that did not diverge (double-``where``), so a diverged world
+reaches neither the loss nor its gradient; the number of diverged worlds is reported.
 
 The controller's params are its own unconstrained representation (for ``object_impedance``,
 the logs of the gains), so the optimiser works on them directly (transform ``identity``);
@@ -47,7 +50,7 @@ import numpy as np
 from armhand_jax.config import _plain
 from armhand_jax.errors import ConfigError, closest_first
 
-LOSS_TERMS = ("position", "orientation", "force", "grasp_cost", "effort")
+LOSS_TERMS = ("position", "orientation", "force", "grasp_cost", "effort", "joint")
 
 TUNE_DEFAULTS: dict = {
     "params": None,
@@ -60,12 +63,14 @@ TUNE_DEFAULTS: dict = {
     "checkpoint_every": 5,
     "seed": 0,
     "validate_worlds": 4,
+    "temperature": None,      # {start, end, schedule}: anneal relaxed switching (tune.anneal)
     "loss": {
         "position": {"weight": 1.0, "scale": 1e-3},
         "orientation": {"weight": 1.0, "scale": 1e-2},
         "force": {"weight": 1.0, "scale": 0.1},
         "grasp_cost": {"weight": 1.0},
         "effort": {"weight": 1e-3, "scale": 1.0},
+        "joint": {"weight": 0.0, "scale": 1e-2},
     },
 }
 
@@ -154,6 +159,9 @@ def per_world_loss(log, loss_cfg: Mapping) -> tuple[jax.Array, dict]:
     if w("grasp_cost") and "grasp_cost" in info:
         U = info["grasp_cost"]
         terms["grasp_cost"] = U[-1] / jnp.maximum(U[0], 1e-12)
+    if w("joint") and "joint_error" in info:
+        e = info["joint_error"]
+        terms["joint"] = jnp.mean(jnp.sum(e * e, axis=-1)) / lc["joint"]["scale"] ** 2
     if w("effort"):
         terms["effort"] = jnp.mean(jnp.sum(log.tau * log.tau, axis=-1)) / lc["effort"][
             "scale"] ** 2
@@ -182,34 +190,76 @@ class TuneTask:
     def n_logs(self, duration: float | None = None) -> int:
         return self.engine.n_logs_for(float(duration or self.settings["duration"]))
 
-    def rollout_fn(self, n_worlds: int, seed: int, duration: float | None = None):
+    def rollout_fn(self, n_worlds: int, seed: int, duration: float | None = None,
+                   mesh=None):
         """``(full_params, key) -> (per-world loss (W,), diverged (W,), terms, log)`` over
-        ``n_worlds`` plant worlds randomized with ``seed`` (noise keys split from ``key``)."""
+        ``n_worlds`` plant worlds randomized with ``seed`` (noise keys split from ``key``).
+
+        ``mesh`` (:func:`armhand_jax.parallel.world_mesh`; None: one device) splits the worlds
+        over its devices (padded to a multiple of its size with copies of the last world and
+        cut back, :func:`armhand_jax.parallel.map_worlds_padded`); the outputs, and a mean
+        over them and its gradient, equal the one-device ones to rounding."""
+        from armhand_jax import parallel
+
         st = self.setup
         models, axes = st.models(n_worlds, seed)
         q0 = jnp.asarray(st.world.qpos0)
         qv0 = jnp.asarray(st.world.qvel0)
-        fn = self.engine.batched(self.n_logs(duration), model_axes=axes, jit=False)
+        n = self.n_logs(duration)
         lc = self.settings["loss"]
+        eng = self.engine
+
+        def one(params, model, key):
+            carry, log = eng.rollout(params, model, q0, qv0, key, n_logs=n)
+            loss, terms = per_world_loss(log, lc)
+            diverged = carry.diverged | jnp.any(log.diverged)
+            return loss, diverged, terms, log
+
+        if mesh is not None and mesh.size > 1:
+            W = parallel.padded_size(n_worlds, mesh.size)
+            (models,) = parallel.place(parallel.pad_worlds((models,), (axes,), mesh.size)
+                                       if axes is not None else (models,), (axes,), mesh)
+        else:
+            W = n_worlds
+        fn = parallel.map_worlds(one, mesh, (None, axes, 0))
 
         def run(params, key):
             keys = jax.random.split(key, n_worlds)
-            carry, log = fn(params, models, q0, qv0, keys)
-            losses, terms = jax.vmap(lambda lg: per_world_loss(lg, lc))(log)
-            diverged = carry.diverged | jnp.any(log.diverged, axis=-1)
-            return losses, diverged, terms, log
+            if W > n_worlds:  # copies of the last world's key (the models are padded alike)
+                keys = jnp.concatenate([keys, jnp.repeat(keys[-1:], W - n_worlds, 0)], 0)
+            out = fn(params, models, keys)
+            return jax.tree.map(lambda x: x[:n_worlds], out)
 
         return run
 
-    def loss_fn(self):
-        """``(tuned params dict, key) -> (loss, aux)`` for :func:`armhand_jax.tune.run`."""
+    def schedule(self):
+        """The annealing schedule of ``tune.temperature`` (None: no relaxation)."""
+        from armhand_jax.tune.anneal import schedule_from_settings
+
+        return schedule_from_settings(self.settings["temperature"],
+                                      int(self.settings["iterations"]))
+
+    def loss_fn(self, mesh=None):
+        """``(tuned params dict, key) -> (loss, aux)`` for :func:`armhand_jax.tune.run`;
+        ``mesh`` as for :meth:`rollout_fn` (the mean over worlds and its gradient are reduced
+        across devices by XLA). With ``tune.temperature`` set the loss takes a third argument,
+        the temperature, put into the controller's relaxed switches
+        (:func:`armhand_jax.planner.relax.with_temperature`)."""
         from armhand_jax.sim import masked_mean
 
         s = self.settings
-        run = self.rollout_fn(int(s["worlds"]), int(s["seed"]))
+        run = self.rollout_fn(int(s["worlds"]), int(s["seed"]), mesh=mesh)
+        relaxed = s["temperature"] is not None
+        if relaxed:
+            from armhand_jax.planner.relax import with_temperature
 
-        def loss(sub, key):
-            losses, diverged, terms, _ = run(self.full_params(sub), key)
+            with_temperature(self.params_full, 0.0)  # refuses params without relaxable logic
+
+        def loss(sub, key, temperature=None):
+            params = self.full_params(sub)
+            if relaxed:
+                params = with_temperature(params, temperature)
+            losses, diverged, terms, _ = run(params, key)
             aux = {"diverged": jnp.sum(diverged).astype(losses.dtype)}
             for k, v in terms.items():
                 aux[f"term_{k}"] = masked_mean(v, diverged)
@@ -221,8 +271,10 @@ class TuneTask:
 def build(cfg) -> TuneTask:
     """The tuning problem of a loaded config (controller, worlds and loss from its sections)."""
     from armhand_jax.sim.setup import from_config
+    from armhand_jax.tune.anneal import schedule_from_settings
 
     settings = tune_settings(cfg)
+    schedule_from_settings(settings["temperature"], int(settings["iterations"]))  # checks it
     st = from_config(cfg)
     params = st.params
     fields = _fields(params)
