@@ -216,3 +216,70 @@ def test_relaxed_planner_rollout_tends_to_the_hard_one_and_has_threshold_gradien
     g = jax.jit(jax.grad(loss))(th0)
     for k, v in g.items():
         assert np.isfinite(float(v)) and abs(float(v)) > 1e-3, (k, float(v))
+
+
+@pytest.mark.slow
+def test_relaxed_case_study_planner_tends_to_the_hard_one():
+    """The 3.2 planner on the planar world's kinematics (0.5 s at T = 2 ms; the hard supervisor
+    removes the manipulability task at step 4): the relaxed model (:func:`relaxed_ch3_model`)
+    plans exactly as the case study's hard model at temperature 0, its deviation decreases with
+    the temperature (0.14, 2.2e-3, 7.7e-5 rad at 0.3, 0.03, 0.001 when measured), and at
+    temperature 0.3 the gradients of a 20-step rollout loss w.r.t. C-bar, C-underbar, mu, the
+    dead-zone thresholds and the cost parameters d_s, q_limit are finite and nonzero. Slow: each
+    case-study planner compiles in 2-5 min on a 2-core CPU."""
+    from armhand_jax import worlds
+    from armhand_jax.planner import plan, planner_init
+    from armhand_jax.planner.case_study import ch3_problem
+    from armhand_jax.planner.relax import relaxed_ch3_model, with_temperature
+
+    w = worlds.build({"name": "planar", "object": "box"})
+    pr = ch3_problem(w.system, w.meta, w.q0)
+    rm = relaxed_ch3_model(pr, w.system)
+    dt, steps = 0.002, 250
+    q0 = jnp.asarray(pr.q_tilde0)
+    hard = jax.jit(lambda p: plan(pr.model, p, planner_init(pr.model, q0), dt, steps)[1])(
+        pr.params)
+    a = np.asarray(hard.active)
+    assert np.any(np.diff(a, axis=0) != 0)  # the horizon holds a switch of the stack
+    soft = jax.jit(lambda p, T: plan(rm, with_temperature(p, T), planner_init(rm, q0), dt,
+                                     steps)[1])
+    np.testing.assert_array_equal(np.asarray(soft(pr.params, 0.0).q), np.asarray(hard.q))
+    errs = [float(np.max(np.abs(np.asarray(soft(pr.params, T).q) - np.asarray(hard.q))))
+            for T in (0.3, 0.1, 0.03, 0.01, 0.003, 0.001)]
+    assert _decreasing(errs) and errs[-1] < 1e-3 and errs[0] > 1e-2, errs
+
+    p = pr.params
+    th0 = {"cost_high": p.supervisor.cost_high, "cost_low": p.supervisor.cost_low,
+           "mu": p.supervisor.mu, "xi_bar": p.task_params[1]["xi_bar"],
+           "w_bar": p.task_params[2]["w_bar"], "d_s": p.cost_params["d_s"],
+           "q_limit": p.cost_params["q_limit"]}
+
+    def put(th):
+        s = p.supervisor._replace(cost_high=th["cost_high"], cost_low=th["cost_low"],
+                                  mu=th["mu"])
+        tp = (p.task_params[0], {**p.task_params[1], "xi_bar": th["xi_bar"]},
+              {**p.task_params[2], "w_bar": th["w_bar"]})
+        return p._replace(supervisor=s, task_params=tp, cost_params={
+            **p.cost_params, "d_s": th["d_s"], "q_limit": th["q_limit"]})
+
+    def loss(th):
+        o = plan(rm, with_temperature(put(th), 0.3), planner_init(rm, q0), dt, 20)[1]
+        return jnp.sum(o.q[-1] ** 2) + jnp.sum(o.rho[-1])
+
+    g = jax.jit(jax.grad(loss))(th0)
+    for k, v in g.items():
+        assert np.isfinite(float(v)) and abs(float(v)) > 1e-9, (k, float(v))
+
+
+def test_with_temperature_reaches_every_relaxation_and_refuses_other_params():
+    from armhand_jax.control.pd_hold import PdHoldParams
+    from armhand_jax.planner.relax import with_temperature
+
+    p = _toy_params({k: jnp.asarray(v) for k, v in TH0.items()})
+    q = with_temperature(p, 0.2)
+    assert float(q.supervisor.temperature) == pytest.approx(0.2)
+    assert float(q.task_params[1]["temperature"]) == pytest.approx(0.2)
+    assert float(q.cost_params["temperature"]) == pytest.approx(0.2)
+    assert q.task_params[0] is None and p.supervisor.temperature == 0.0  # p unchanged
+    with pytest.raises(ConfigError, match="a temperature needs planner params"):
+        with_temperature(PdHoldParams(jnp.ones(2), jnp.ones(2)), 0.1)
