@@ -177,3 +177,24 @@ def test_config_gains_reach_the_planner_in_the_thesis_order(world):
     assert sizes == [1, 2, 4]
     assert float(pr.params.K_o) == 450.0
     np.testing.assert_allclose(np.asarray(pr.params.task_params[2]["w_d"]), [1.8, 1.3, 1.8, 1.3])
+
+
+@pytest.mark.slow
+def test_configured_controller_on_mjx_follows_cpu_mujoco(tmp_path):
+    """The same config on MJX and on CPU MuJoCo (float64, 5 ms from the grasp): the planner
+    + parallel force/pose loop gives the same joints and pad forces on both engines (a full
+    4 s run agreed to 2e-9 rad and 2.4e-7 N)."""
+    runs = {}
+    for eng in ("mjx", "mujoco"):
+        out = tmp_path / eng
+        assert cli.main(["simulate", CH3, "--engine", eng, "--out", str(out), "--x64",
+                         "--no-progress", "--duration", "0.005",
+                         "--set", "controller.params.duration=0.005",
+                         "--set", "output.plots=false", "--set", "output.log_every=5"]) == 0
+        runs[eng] = np.load(out / "trajectory.npz")
+    a, b = runs["mjx"], runs["mujoco"]
+    assert len(a["t"]) == len(b["t"]) == 10
+    np.testing.assert_allclose(a["q"], b["q"], atol=1e-9)
+    np.testing.assert_allclose(a["normal_force"], b["normal_force"], atol=1e-6)
+    np.testing.assert_allclose(a["info.force_error"], b["info.force_error"], atol=1e-6)
+    assert np.abs(a["q"][0, -1] - a["q"][0, 0]).max() > 1e-6  # the loop moved the joints
