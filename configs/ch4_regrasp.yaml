@@ -1,8 +1,7 @@
 # Thesis 4.2.1: regrasping. The ellipse (m = 1 kg, semi-axes 70 and 28 mm) is held still while
 # the fingers slide from non-optimal contacts to the minimum of the grasp-quality cost U (4.8),
 # under the object-impedance / direct force controller of 4.1 with internal forces
-# f_cId = f_o N(G) n. Gains below (changes from the thesis
-# explained there).
+# f_cId = f_o N(G) n. Gains below (the changes from the thesis, with their reasons, there).
 world:
   name: planar
   object: ellipse
@@ -51,18 +50,25 @@ controller:
     K_pf: 800.0               # K_pf = 800 I_4
     k_fc: 30.0                # read with millimetres (length_unit, see object_impedance)
     k_fgrad: 30.0             # k_f-nabla, as k_fc
-    # K_v,theta: thesis 4 N m s/rad, tuned for the printed M_o = 10 kg m^2. On the uniform
-    # plate (1.42e-3 kg m^2) it is a rotational pole at K_v/M_o = 2800 1/s, beyond the 1 kHz
-    # control rate and the ~27 1/s finger force loop: the rotation blows up within 20 ms of
-    # the first disturbance. 0.26 = 2 sqrt(k_o M_o), critical damping with the thesis k_o.
-    K_v: [120.0, 120.0, 0.26]
-    K_p: 3000.0               # K_p = 3e3 I_2
-    k_o: 12.0                 # rotational stiffness (thesis)
+    # Object-level gains: the thesis's K_p = 3e3 I_2, K_v = diag(120, 120, 4), k_o = 12 diverge
+    # here. The object impedance acts through the finger force loop, whose closed loop with
+    # the 1000 N/m pads is M_d pddot + K_d pdot + K_pf k_fc k_pad p: poles at 27 and 870 1/s;
+    # an object-level bandwidth above ~27 1/s is not realised and the loop chatters (desired
+    # normal forces swing by +-30 N, fingers let go). The thesis's rotational pair was tuned
+    # for the printed M_o = 10 kg m^2 (sqrt(k_o/M_o) = 1.1 rad/s); on the uniform plate
+    # (1.42e-3 kg m^2) it is 92 rad/s, and K_v,theta / M_o = 2800 1/s is beyond the 1 kHz
+    # control rate: with the 0.01 rad orientation noise of 4.2 the held optimal grasp drifts
+    # 16 mm in 0.5 s (k_o = 1e-3: 0.46 mm). Translation: sqrt(K_p/m) = 55 rad/s. Chosen: the
+    # bandwidths 8.4 rad/s (k_o = 0.1) and 32 rad/s (K_p = 1e3), critically damped
+    # (K_v = 2 sqrt(K m)); with them the regrasp no longer diverges (CPU MuJoCo runs).
+    K_v: [63.0, 63.0, 0.024]
+    K_p: 1000.0
+    k_o: 0.1
     f_o: 10.0                 # internal force magnitude (4.2.1)
     # K_q0 (not in the thesis; package default 10): with damping only, the internal motions
     # of the 7-joint arms integrate the 90 % link-mass mismatch into joint drifts of 3-5
     # rad/s that kick the grasp after ~0.13 s. A posture spring (null_stiffness, 1/s^2) on the
-    # null space of J_p with K_q0 = 100 1/s (critically damped: 100^2 / 4 = 2500 > 400) keeps
+    # null space of J_p with K_q0 = 100 1/s (overdamped: 100^2 / 4 = 2500 > 400) keeps
     # them bounded (holding the optimal grasp: drift 0.45 mm over 0.5 s instead of divergence).
     K_q0: 100.0
     null_stiffness: 400.0

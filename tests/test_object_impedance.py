@@ -761,3 +761,66 @@ def test_contact_weights_make_the_external_forces_lean_on_the_normals():
                     zip(np.asarray(r), np.asarray(n), strict=True)], 1)  # (6, 7) frictionless
     lam = np.linalg.lstsq(Gn, np.asarray(w), rcond=None)[0]  # compressive magnitudes
     np.testing.assert_allclose(f, -lam[:, None] * np.asarray(n), atol=1e-3 * np.abs(f).max())
+
+
+# --------------------------------------------------------------------------------------------
+# the rollout gradient through the controller (issue 5, item 4): MJX, float64, noise off
+# --------------------------------------------------------------------------------------------
+
+
+@pytest.mark.slow
+def test_rollout_gradient_through_object_impedance_is_finite_and_matches_central_fd():
+    """d(loss)/d(log-gains) of a 20 ms MJX rollout of the regrasp config (noise off, nominal
+    mismatch on, float64), loss = 1e3 |qpos(T) - qpos(0)|^2 (joints, pads, object), against
+    central differences along a random direction in the log-gain space and along single
+    gains (K_p, k_fc)."""
+    import os
+
+    from armhand_jax.config import load_config
+    from armhand_jax.sim import world_keys
+    from armhand_jax.sim.setup import from_config
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    periods = 20
+    cfg = load_config(os.path.join(root, "configs", "ch4_regrasp.yaml"),
+                      ["sensors.noise=false", f"output.log_every={periods}"])
+    st = from_config(cfg)
+    eng, model = st.engine, st.plant.model
+    q0 = jnp.asarray(st.world.qpos0)
+    qv0 = jnp.asarray(st.world.qvel0)
+    key = world_keys(0, 1)[0]
+
+    def loss(p):
+        carry = eng.init(p, model, q0, qv0, key)
+        carry, _ = eng.run(p, model, carry, 0, 1)
+        return 1e3 * jnp.sum((carry.data.qpos - q0) ** 2), carry.diverged
+
+    vg = jax.jit(jax.value_and_grad(loss, has_aux=True))
+    p0 = st.params
+    (L0, div), g = vg(p0)
+    assert not bool(div) and float(L0) > 0
+    leaves = jax.tree.leaves(g)
+    assert all(np.all(np.isfinite(np.asarray(x))) for x in leaves)
+
+    rng = np.random.default_rng(0)
+    d = jax.tree.map(lambda x: jnp.asarray(rng.standard_normal(np.shape(x))), p0)
+    eps = 1e-5
+
+    def along(direction):
+        lp = float(vg(jax.tree.map(lambda x, y: x + eps * y, p0, direction))[0][0])
+        lm = float(vg(jax.tree.map(lambda x, y: x - eps * y, p0, direction))[0][0])
+        fd = (lp - lm) / (2 * eps)
+        ad = float(sum(jnp.sum(a * b) for a, b in zip(jax.tree.leaves(g),
+                                                        jax.tree.leaves(direction),
+                                                        strict=True)))
+        return ad, fd
+
+    results = {"random": along(d)}
+    zero = jax.tree.map(jnp.zeros_like, p0)
+    for name in ("K_p", "k_fc"):
+        e = zero._replace(**{name: jnp.ones_like(getattr(p0, name))})
+        results[name] = along(e)
+    print({k: (ad, fd, abs(ad - fd) / max(abs(fd), 1e-12)) for k, (ad, fd) in results.items()})
+    for name, (ad, fd) in results.items():
+        assert abs(fd) > 1e-8, name
+        assert ad == pytest.approx(fd, rel=1e-3), (name, ad, fd)

@@ -825,7 +825,11 @@ def object_impedance(
 
     Returns:
       ``(controller, params)``; ``params`` is a :class:`Gains` of raw log-gains
-      (gains = exp(params), :func:`params_to_gains`).
+      (gains = exp(params), :func:`params_to_gains`). The step's info holds the values of
+      :func:`control_law` and grasp_cost U (), f_nabla (N, 3), xi (N, dim), contact_points,
+      normals (N, 3), normal_force_desired / normal_force_error (N,) (desired minus measured),
+      p_od (3,) and quat_od (4,) (the desired CoG and orientation, [w, x, y, z]),
+      object_position_error (3,), object_orientation_error () and tau (n,).
     """
     from armhand_jax.control.base import Command, Controller
     from armhand_jax.dynamics import joint_dynamics, object_dynamics
