@@ -22,7 +22,8 @@ worlds as the worst world: max of errors, costs and forces, any of the flags):
   over the last 10 %, and what the impedance (4.2) predicts at rest with exact force tracking:
   h_Delta = h_e, K_p (p_od - p_o) = -K_e (p_o - x_r), so p_o = (K_p p_od + K_e x_r) / (K_p + K_e)
   and h_e = K_e K_p / (K_p + K_e) (x_r - p_od) per axis (``interaction_force_predicted_N``,
-  with p_od the final desired position and K_p the controller's ``params.K_p``).
+  with p_od the planned final position (start + ``controller.params.trajectory.
+  displacement``, else the last logged p_od) and K_p the controller's ``params.K_p``).
 
 Plots mirroring Figs. 4.4-4.10: normal-force errors (fingers 1, 2 / 3, 4), object position and
 orientation errors, virtual forces and U, normal forces, and for the environment the
@@ -121,8 +122,11 @@ def predicted_interaction_force(K_p: np.ndarray, K_e: np.ndarray, p_od: np.ndarr
 
 def world_metrics(traj: Mapping, w: int, case: str, ipos: np.ndarray | None = None,
                   K_e: np.ndarray | None = None, x_r: np.ndarray | None = None,
-                  K_p: np.ndarray | None = None) -> dict:
-    """Metrics of world ``w`` of a trajectory dict (see the module docstring)."""
+                  K_p: np.ndarray | None = None, p_od_final: np.ndarray | None = None
+                  ) -> dict:
+    """Metrics of world ``w`` of a trajectory dict (see the module docstring).
+    ``p_od_final`` (2,): the planned final (x, z) of the object for the interaction-force
+    prediction (default: the last logged p_od, which a diverged run freezes early)."""
     t = np.asarray(traj["t"])
     T = t.shape[0]
     fin = _final_slice(T)
@@ -169,7 +173,8 @@ def world_metrics(traj: Mapping, w: int, case: str, ipos: np.ndarray | None = No
         xr = np.asarray(x_r, float)[:2]
         h_e = -(cog[:, [0, 2]] - xr) * K              # (T, 2) x, z
         hn = np.linalg.norm(h_e, axis=1)
-        pred = predicted_interaction_force(np.asarray(K_p, float), K, p_od[-1, [0, 2]], xr)
+        p_end = p_od[-1, [0, 2]] if p_od_final is None else np.asarray(p_od_final, float)
+        pred = predicted_interaction_force(np.asarray(K_p, float), K, p_end, xr)
         out.update(
             interaction_force_final_N=float(hn[fin].mean()),
             interaction_force_final_xz_N=[float(v) for v in h_e[fin].mean(axis=0)],
@@ -229,7 +234,14 @@ def evaluate(cfg, traj: Mapping, setup) -> dict:
         K_e, x_r = environment_params(cfg)
         K_p = np.broadcast_to(np.asarray(_plain(_get(cfg, "controller.params.K_p", 3e3)),
                                          float), (2,))
-    worlds = [world_metrics(traj, w, case, ipos, K_e, x_r, K_p) for w in range(W)]
+    p_end = None
+    disp = _plain(_get(cfg, "controller.params.trajectory.displacement"))
+    if case == "environment" and disp is not None and "info.p_od" in traj:
+        disp = np.asarray(disp, float)
+        p0 = np.asarray(traj["info.p_od"], float)[:, 0][:, [0, 2]]
+        p_end = p0 + (disp[:2] if disp.shape == (3,) else disp[[0, 2]])
+    worlds = [world_metrics(traj, w, case, ipos, K_e, x_r, K_p,
+                            None if p_end is None else p_end[w]) for w in range(W)]
     for w in worlds:
         w["aims"] = aims(case, w)
     summary = _summarise([{k: v for k, v in w.items() if k != "aims"} for w in worlds])
