@@ -18,6 +18,9 @@ world:
       displacement: [0.3, 0.0, -0.5]   # 5.2.1
     table:
       press: 0.005                     # table top 5 mm above the object's final bottom
+    contact:                           # pad-object pairs: d0 0.998 (world default 0.99) cuts
+      solimp: [0.998, 0.999, 0.0005, 0.5, 2.0]   # the object's creep under MuJoCo's soft
+                                       # friction 5x, 0.36 -> 0.074 mm/s (worlds/wam.py notes)
     human:                             # push/pull on the handle during the motion
       t_start: 25.0
       t_end: 31.0

@@ -42,11 +42,14 @@ creep down through the grasp at about ``R m g / (3 B)`` however well the normal 
 regulated. With solimp d0 = 0.99 (R = 0.257, B = 1001 1/s) that is 0.34 mm/s predicted, 0.36
 mm/s measured under the chapter 5 controller (8.6 mm over the 24 s grasp of 5.2; fingers and
 forces steady to 1e-4 rad and 1e-3 N); the measured rate follows R (d0 = 0.997: 0.100
-predicted, 0.111 measured; impratio 2: 0.168, 0.184; d0 = 0.998: 0.067, 0.074), so the
-default is d0 = 0.998 (1.8 mm over the grasp). Stiffer friction does not hold: d0 = 0.999 or
-impratio = 4 lets the object roll and slide out of balance in the grasp (13 and 43 mm in
-10 s, a pad force down to 0.3 N); more solver iterations do not change that, and MJX has no
-noslip solver.
+predicted, 0.111 measured; impratio 2: 0.168, 0.184; d0 = 0.998: 0.067, 0.074). Stiffer
+friction does not hold: d0 = 0.999 or impratio = 4 lets the object roll and slide out of
+balance in the grasp (13 and 43 mm in 10 s, a pad force down to 0.3 N); more solver
+iterations do not change that, and MJX has no noslip solver. The stiffer contact also passes
+more sensor noise into the grasp: with the 4.2 noise the normal-force ripple grows from
+0.03-0.05 N RMS (d0 = 0.99) to 0.12-0.21 N (0.997, 0.998) and the object creeps 1.45-1.5 mm/s
+instead of 0.38 mm/s. The default stays d0 = 0.99; configs/ch5_arm_hand.yaml (no noise, as
+the experiment) sets 0.998, 1.8 mm of creep over the 24 s grasp.
 """
 
 from __future__ import annotations
@@ -110,9 +113,10 @@ DEFAULTS: dict = {
             "mass": 0.02},
     "friction": 1.0,
     # pad-object pairs; solimp d0 sets the creep of the held object under soft friction (see
-    # the module notes): 0.99 crept 0.36 mm/s, 0.998 creeps 0.074 mm/s, 0.999 loses the grasp
+    # the module notes): 0.99 creeps 0.36 mm/s, 0.998 0.074 mm/s without sensor noise, but
+    # 1.5 mm/s with the 4.2 noise (0.99: 0.38); 0.999 loses the grasp
     "contact": {"condim": 3, "solref": [0.002, 1.0],
-                "solimp": [0.998, 0.999, 0.0005, 0.5, 2.0], "margin": 0.0},
+                "solimp": [0.99, 0.999, 0.0005, 0.5, 2.0], "margin": 0.0},
     "handle_box": {
         "mass": 0.4,
         "half_size": [None, 0.05, 0.06],  # along the grasp axis (set by the grasp), y, z
