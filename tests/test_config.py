@@ -13,14 +13,10 @@ CONFIGS = ["ch3_dual_arm_box", "ch4_regrasp", "ch4_object_motion", "ch4_environm
 
 
 @pytest.mark.parametrize("name", CONFIGS)
-def test_every_shipped_config_loads_and_runs_pd_hold(name):
+def test_every_shipped_config_loads_with_its_chapters_controller(name):
     cfg = load_config(f"configs/{name}.yaml")
-    if name.startswith("ch4_"):   # the chapter 4 case studies run their thesis controller
-        assert cfg.controller.name == "object_impedance"
-    elif name == "ch5_arm_hand":  # and chapter 5 its own (issue 7)
-        assert cfg.controller.name == "wrist_impedance"
-    else:
-        assert cfg.controller.name == "pd_hold" and dict(cfg.controller.params) == {}
+    expected = {"ch3": "parallel_force", "ch4": "object_impedance", "ch5": "wrist_impedance"}
+    assert cfg.controller.name == expected[name[:3]]
     assert set(cfg) == set(DEFAULTS)
 
 
