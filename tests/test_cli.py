@@ -98,7 +98,7 @@ def test_export_xml_writes_the_world_mjcf_with_its_grasp_keyframe(tmp_path):
 @pytest.mark.parametrize("sets, message", [
     (["sensors.nosie=false"], r"sensors\.nosie.*'noise'"),
     (["controller=pd_hodl"], r"controller\.name.*'pd_hold'"),
-    (["controller.params.kpp=3"], r"controller\.params\.kpp.*'kp'"),
+    (["controller=pd_hold", "controller.params.kpp=3"], r"controller\.params\.kpp.*'kp'"),
     (["sim.timestep=-1"], r"timestep"),
     (["sim.rates.tactile=0.3"], r"sensors\.rates\.contact_force.*multiple"),
     (["randomize.friction=[2,1]"], r"randomize\.friction"),
