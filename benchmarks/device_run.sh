@@ -1,0 +1,40 @@
+#!/usr/bin/env bash
+# The figures of benchmarks/RESULTS.md that need a GPU, in one device session (each step under
+# its own time limit, so a slow one leaves the others their share; every script writes its JSON
+# as it goes). Usage: OUT=dir bash benchmarks/device_run.sh [steps...]
+# steps: planar ch5 tune_ch4 tune_ch4_x5 compare_ch4 (default: all, in that order)
+set -u
+OUT=${OUT:-runs/device}
+mkdir -p "$OUT"
+steps=("$@")
+[ ${#steps[@]} -eq 0 ] && steps=(planar tune_ch4 ch5 tune_ch4_x5 compare_ch4)
+nvidia-smi --query-gpu=name,memory.total --format=csv,noheader 2>/dev/null
+quiet() { grep -v -i -E "warp|UserWarning|warnings.warn"; }
+for s in "${steps[@]}"; do
+  echo "=== $s $(date -u +%FT%TZ)"
+  case $s in
+    planar)
+      timeout "${T_PLANAR:-170}" python3 benchmarks/throughput.py --config configs/ch4_regrasp.yaml \
+        --batch 1 1024 8192 65536 --periods 100 --repeats 3 --grad-batch 256 1024 \
+        --iterations 1 2 4 8 --json "$OUT/throughput_planar.json" 2>&1 | quiet | tail -45 ;;
+    ch5)
+      timeout "${T_CH5:-110}" python3 benchmarks/throughput.py --config configs/ch5_arm_hand.yaml \
+        --batch 1 1024 8192 --periods 50 --repeats 2 --grad-batch 256 --skip iterations \
+        --json "$OUT/throughput_ch5.json" 2>&1 | quiet | tail -30 ;;
+    tune_ch4|tune_ch4_x5)
+      scale=0.2; [ "$s" = tune_ch4_x5 ] && scale=5.0
+      timeout "${T_TUNE:-240}" python3 -m armhand_jax.cli tune configs/ch4_regrasp.yaml \
+        --worlds "${TUNE_WORLDS:-1024}" --iterations "${TUNE_ITERS:-50}" \
+        --duration "${TUNE_DURATION:-0.2}" --start-scale $scale --no-progress \
+        --out "$OUT/$s" 2>&1 | quiet | tail -8
+      timeout 120 python3 -m armhand_jax.cli validate configs/ch4_regrasp.yaml \
+        --params "$OUT/$s/params.json" --worlds 8 --duration "${TUNE_DURATION:-0.2}" \
+        --out "$OUT/$s/validate" 2>&1 | quiet | tail -5 ;;
+    compare_ch4)
+      timeout "${T_CMP:-200}" python3 benchmarks/tuning.py configs/ch4_regrasp.yaml \
+        --set tune.worlds=256 --set tune.duration=0.1 --set tune.start_scale=0.2 \
+        --iterations 30 --population 16 --no-progress --json "$OUT/tuning_ch4.json" 2>&1 \
+        | quiet | tail -15 ;;
+  esac
+done
+echo "=== done $(date -u +%FT%TZ)"

@@ -1,0 +1,177 @@
+"""Gradient tuning against gradient-free tuning on the same batched rollouts.
+
+For one tuning config (its ``tune`` section: tuned params, worlds, duration, loss, detuned start),
+three optimisers minimise the same loss from the same start on the same device:
+
+* **gradient** -- adam with clipping through the batched MJX rollout
+  (:func:`armhand_jax.tune.run`, ``jax.value_and_grad``);
+* **cma_es** and **random_search** -- evosax (:func:`armhand_jax.tune.baselines.optimize`), a
+  population of candidates per generation, each a batched rollout of the same worlds.
+
+Every optimiser's step ``i`` sees the same noise key (``fold_in(PRNGKey(seed), i)``) and the same
+randomized plant worlds. Cost is counted in **world-rollouts** (one closed-loop rollout of one
+world: a gradient iteration costs ``worlds`` of them, forward and backward; a generation costs
+``population * worlds``) and in wall time. The table reports, for each pair, the rollouts and time
+each method needs to reach the best loss the other reached, and each method's best params
+re-evaluated on one common held-out key (the per-step losses are noisy estimates).
+
+    python benchmarks/tuning.py configs/ch4_regrasp.yaml --set tune.worlds=4 --iterations 5 \
+        --generations 3 --population 4 --json /tmp/tuning.json          # CPU smoke run
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import os
+import platform
+import sys
+import time
+
+import numpy as np
+
+
+def _first_reaching(evals, losses, target):
+    """Smallest evaluation count (and its index) whose best-so-far loss is <= target."""
+    best = np.minimum.accumulate(np.asarray(losses, float))
+    hit = np.nonzero(best <= target)[0]
+    return (None, None) if hit.size == 0 else (int(evals[hit[0]]), int(hit[0]))
+
+
+def main(argv=None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("config")
+    ap.add_argument("--set", dest="overrides", action="append", default=[],
+                    metavar="KEY=VALUE", help="config override (repeatable)")
+    ap.add_argument("--iterations", type=int, default=None, help="gradient iterations")
+    ap.add_argument("--generations", type=int, default=None, help="CMA-ES / random-search "
+                    "generations (default: as many world-rollouts as the gradient run, times 3)")
+    ap.add_argument("--population", type=int, default=16)
+    ap.add_argument("--sigma0", type=float, default=0.3)
+    ap.add_argument("--methods", nargs="+", default=["gradient", "cma_es", "random_search"],
+                    choices=["gradient", "cma_es", "random_search"])
+    ap.add_argument("--x64", action="store_true")
+    ap.add_argument("--json", default=None)
+    ap.add_argument("--no-progress", action="store_true")
+    a = ap.parse_args(argv)
+
+    import jax
+
+    if a.x64:
+        jax.config.update("jax_enable_x64", True)
+    from armhand_jax.config import load_config
+    from armhand_jax.tune import default_optimizer, run
+    from armhand_jax.tune.baselines import optimize
+    from armhand_jax.tune.task import build, params_to_json
+
+    cfg = load_config(a.config, a.overrides)
+    task = build(cfg)
+    s = task.settings
+    W = int(s["worlds"])
+    iters = int(a.iterations if a.iterations is not None else s["iterations"])
+    gens = a.generations if a.generations is not None else max(1, -(-3 * iters // a.population))
+    spec = {k: "identity" for k in task.start}
+    loss_fn = task.loss_fn()
+    seed = int(s["seed"])
+    held = jax.jit(lambda p: loss_fn(p, jax.random.PRNGKey(seed + 999))[0])
+
+    res = {"date": datetime.datetime.now().isoformat(timespec="seconds"),
+           "command": " ".join([os.path.basename(sys.executable), *sys.argv]),
+           "device": str(jax.devices()[0]), "device_kind": jax.devices()[0].device_kind,
+           "jax": jax.__version__, "host": platform.node(), "config": a.config,
+           "overrides": a.overrides, "controller": task.setup.controller.name,
+           "tuned": list(task.names), "worlds": W, "duration_s": float(s["duration"]),
+           "start_scale": float(s["start_scale"]), "population": a.population,
+           "methods": {}}
+
+    def save():
+        if a.json:
+            with open(a.json, "w") as f:
+                json.dump(res, f, indent=2)
+
+    t0 = time.perf_counter()
+    l_start = float(held(task.start))
+    res["start_heldout_loss"] = l_start
+    res["heldout_compile_and_eval_s"] = time.perf_counter() - t0
+
+    if "gradient" in a.methods:
+        t0 = time.perf_counter()
+        r = run(loss_fn, task.start, spec, iterations=iters, seed=seed,
+                optimizer=default_optimizer(float(s["learning_rate"]), float(s["clip"])),
+                progress=not a.no_progress)
+        wall = time.perf_counter() - t0
+        h = r.history
+        steps = [x["wall_time_s"] for x in h]
+        res["methods"]["gradient"] = {
+            "losses": [x["loss"] for x in h],
+            "evaluations": [W * (i + 1) for i in range(len(h))],
+            "wall_s": list(np.cumsum(steps)), "total_wall_s": wall,
+            "first_step_s (compile)": steps[0] if steps else None,
+            "step_s_median": float(np.median(steps[1:])) if len(steps) > 1 else None,
+            "nonfinite_grad_iterations": int(sum(x["nonfinite_grad_entries"] > 0 for x in h)),
+            "heldout_loss": float(held(r.params)), "params": params_to_json(r.params)}
+        save()
+    for m in ("cma_es", "random_search"):
+        if m not in a.methods:
+            continue
+        t0 = time.perf_counter()
+        b = optimize(loss_fn, task.start, spec, method=m, generations=gens,
+                     population=a.population, sigma0=a.sigma0, seed=seed,
+                     progress=not a.no_progress)
+        wall = time.perf_counter() - t0
+        steps = [x["wall_time_s"] for x in b.history]
+        res["methods"][m] = {
+            "losses": [x["generation_best"] for x in b.history],
+            "evaluations": [W * x["evaluations"] for x in b.history],
+            "wall_s": list(np.cumsum(steps)), "total_wall_s": wall,
+            "first_step_s (compile)": steps[0] if steps else None,
+            "step_s_median": float(np.median(steps[1:])) if len(steps) > 1 else None,
+            "heldout_loss": float(held(b.params)), "params": params_to_json(b.params)}
+        save()
+
+    # who reaches whose best, at what cost
+    ms = res["methods"]
+    rows = []
+    for m, r in ms.items():
+        rows.append({"method": m, "best_loss": float(np.min(r["losses"])),
+                     "heldout_loss": r["heldout_loss"], "world_rollouts": r["evaluations"][-1],
+                     "wall_s": r["total_wall_s"], "step_s": r["step_s_median"]})
+    cmp = []
+    for m, r in ms.items():
+        for o, ro in ms.items():
+            if m == o:
+                continue
+            target = float(np.min(ro["losses"]))
+            ev, i = _first_reaching(r["evaluations"], r["losses"], target)
+            ev_o, i_o = _first_reaching(ro["evaluations"], ro["losses"], target)
+            cmp.append({"method": m, "target": f"best of {o}", "target_loss": target,
+                        "world_rollouts": ev, "wall_s": None if i is None else r["wall_s"][i],
+                        "other_world_rollouts": ev_o,
+                        "rollout_ratio": None if ev is None else ev / ev_o})
+    res["table"], res["reach"] = rows, cmp
+    save()
+
+    print(f"\n{res['controller']} on {res['device']}: {W} worlds x {s['duration']} s, tuned "
+          f"{', '.join(task.names)}, start x{s['start_scale']}; held-out loss at the start "
+          f"{l_start:.4g}")
+    print(f"{'method':<14}{'best loss':>12}{'held-out':>12}{'rollouts':>10}{'wall s':>9}"
+          f"{'s/step':>9}")
+    for r in rows:
+        st = "-" if r["step_s"] is None else f"{r['step_s']:.3f}"
+        print(f"{r['method']:<14}{r['best_loss']:>12.4g}{r['heldout_loss']:>12.4g}"
+              f"{r['world_rollouts']:>10d}{r['wall_s']:>9.1f}{st:>9}")
+    print(f"\n{'method':<14}{'reaches':<22}{'rollouts':>10}{'wall s':>9}{'other':>8}{'ratio':>8}")
+    for c in cmp:
+        ev = "never" if c["world_rollouts"] is None else str(c["world_rollouts"])
+        ws = "-" if c["wall_s"] is None else f"{c['wall_s']:.1f}"
+        ra = "-" if c["rollout_ratio"] is None else f"{c['rollout_ratio']:.3g}"
+        print(f"{c['method']:<14}{c['target']:<22}{ev:>10}{ws:>9}{c['other_world_rollouts']:>8}"
+              f"{ra:>8}")
+    if a.json:
+        print(f"\nwrote {a.json}")
+    return res
+
+
+if __name__ == "__main__":
+    main()
