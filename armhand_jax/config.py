@@ -42,6 +42,7 @@ from typing import Any
 import yaml
 
 from armhand_jax import worlds
+from armhand_jax._util import plain
 from armhand_jax.errors import ConfigError
 from armhand_jax.worlds._mjcf import SIM_KEYS, sim_settings
 from armhand_jax.worlds._schema import OPEN, check_keys, check_tree, check_value, type_name
@@ -115,14 +116,7 @@ def _yaml_load(text: str, where: str):
 # ----------------------------------------------------------------------------------------
 # The read-only config object
 # ----------------------------------------------------------------------------------------
-def _plain(x):
-    if isinstance(x, Config):
-        return x.to_dict()
-    if isinstance(x, Mapping):
-        return {k: _plain(v) for k, v in x.items()}
-    if isinstance(x, list | tuple):
-        return [_plain(v) for v in x]
-    return x
+_plain = plain  # nested mappings/sequences as plain dicts and lists
 
 
 class Config(Mapping):

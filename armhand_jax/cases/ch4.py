@@ -120,6 +120,26 @@ def predicted_interaction_force(K_p: np.ndarray, K_e: np.ndarray, p_od: np.ndarr
     return k * (np.asarray(x_r, float) - np.asarray(p_od, float))
 
 
+def _pose_errors(traj: Mapping, w: int, ipos: np.ndarray) -> tuple:
+    """World ``w``'s object CoG (T, 3), desired position p_od (T, 3), position error
+    |p_od - p_o| in the plane (T,) and orientation error angle (T,) against the controller's
+    desired pose (``info.p_od``, ``info.quat_od``; without them, against the initial pose:
+    the object held still)."""
+    pos = np.asarray(traj["object_pos"][w], float)
+    R = _quat_mat(np.asarray(traj["object_quat"][w], float))
+    cog = pos + R @ ipos
+    T = cog.shape[0]
+    p_od = np.asarray(traj["info.p_od"][w], float) if "info.p_od" in traj else cog[:1].repeat(T, 0)
+    perr = np.linalg.norm((p_od - cog)[:, [0, 2]], axis=1)
+    if "info.quat_od" in traj:
+        R_d = _quat_mat(np.asarray(traj["info.quat_od"][w], float))
+    else:
+        R_d = np.broadcast_to(R[0], R.shape)
+    Rrel = np.einsum("tji,tjk->tik", R_d, R)
+    oerr = np.arccos(np.clip((np.trace(Rrel, axis1=1, axis2=2) - 1.0) / 2.0, -1.0, 1.0))
+    return cog, p_od, perr, oerr
+
+
 def world_metrics(traj: Mapping, w: int, case: str, ipos: np.ndarray | None = None,
                   K_e: np.ndarray | None = None, x_r: np.ndarray | None = None,
                   K_p: np.ndarray | None = None, p_od_final: np.ndarray | None = None
@@ -131,18 +151,7 @@ def world_metrics(traj: Mapping, w: int, case: str, ipos: np.ndarray | None = No
     T = t.shape[0]
     fin = _final_slice(T)
     ipos = np.zeros(3) if ipos is None else np.asarray(ipos, float)
-    pos = np.asarray(traj["object_pos"][w], float)
-    R = _quat_mat(np.asarray(traj["object_quat"][w], float))
-    cog = pos + R @ ipos
-    p_od = np.asarray(traj["info.p_od"][w], float) if "info.p_od" in traj else cog[:1].repeat(T, 0)
-    perr = np.linalg.norm((p_od - cog)[:, [0, 2]], axis=1)
-    if "info.quat_od" in traj:
-        R_d = _quat_mat(np.asarray(traj["info.quat_od"][w], float))
-    else:
-        R_d = np.broadcast_to(R[0], R.shape)
-    Rrel = np.einsum("tji,tjk->tik", R_d, R)
-    cosang = np.clip((np.trace(Rrel, axis1=1, axis2=2) - 1.0) / 2.0, -1.0, 1.0)
-    oerr = np.arccos(cosang)
+    cog, p_od, perr, oerr = _pose_errors(traj, w, ipos)
     fn = np.asarray(traj["normal_force"][w], float)
     out: dict[str, Any] = {}
     if "info.normal_force_desired" in traj:
@@ -261,9 +270,7 @@ def plots(out: str, cfg, traj: Mapping, setup) -> list[str]:
     t = np.asarray(traj["t"])
     w = 0
     ipos = _object_ipos(setup)
-    pos = np.asarray(traj["object_pos"][w], float)
-    R = _quat_mat(np.asarray(traj["object_quat"][w], float))
-    cog = pos + R @ ipos
+    cog, p_od, perr, oerr = _pose_errors(traj, w, ipos)
     files: list[str] = []
 
     def save(fig, name):
@@ -287,14 +294,6 @@ def plots(out: str, cfg, traj: Mapping, setup) -> list[str]:
         ax[0].set_title("normal force errors (Figs. 4.4, 4.8)")
         save(fig, f"ch4_{case}_normal_force_error.png")
 
-    p_od = np.asarray(traj["info.p_od"][w], float) if "info.p_od" in traj else cog
-    perr = np.linalg.norm((p_od - cog)[:, [0, 2]], axis=1)
-    if "info.quat_od" in traj:
-        R_d = _quat_mat(np.asarray(traj["info.quat_od"][w], float))
-    else:
-        R_d = np.broadcast_to(R[0], R.shape)
-    Rrel = np.einsum("tji,tjk->tik", R_d, R)
-    oerr = np.arccos(np.clip((np.trace(Rrel, axis1=1, axis2=2) - 1) / 2, -1, 1))
     fig, ax = plt.subplots(2, 1, figsize=(7, 4.4), sharex=True)
     ax[0].plot(t, 1e3 * perr, lw=0.8)
     ax[0].set_ylabel("|p_od - p_o| [mm]")

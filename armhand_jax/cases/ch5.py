@@ -51,6 +51,7 @@ from typing import Any
 import mujoco
 import numpy as np
 
+from armhand_jax._util import plain
 from armhand_jax.errors import ConfigError
 
 FINGERS = ("F1", "F2", "thumb")
@@ -119,12 +120,7 @@ def quintic(s: np.ndarray) -> np.ndarray:
 # ----------------------------------------------------------------------------------------------
 # task
 # ----------------------------------------------------------------------------------------------
-def _plain(x):
-    if isinstance(x, Mapping):
-        return {k: _plain(v) for k, v in x.items()}
-    if isinstance(x, list | tuple):
-        return [_plain(v) for v in x]
-    return x
+_plain = plain  # nested mappings/sequences as plain dicts and lists
 
 
 def task_of(cfg) -> dict:

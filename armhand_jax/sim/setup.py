@@ -32,6 +32,7 @@ import numpy as np
 from mujoco import mjx
 
 from armhand_jax import control, worlds
+from armhand_jax._util import plain
 from armhand_jax.control.base import Controller
 from armhand_jax.errors import ConfigError
 from armhand_jax.sim import randomize as rnd
@@ -80,12 +81,7 @@ def _get(cfg, path: str, default=None):
     return node
 
 
-def _plain(x):
-    if isinstance(x, Mapping):
-        return {k: _plain(v) for k, v in x.items()}
-    if isinstance(x, list | tuple):
-        return [_plain(v) for v in x]
-    return x
+_plain = plain  # nested mappings/sequences as plain dicts and lists
 
 
 def sensor_periods(rates: Mapping | None) -> dict:

@@ -22,6 +22,7 @@ from typing import Any
 import mujoco
 import numpy as np
 
+from armhand_jax._util import plain
 from armhand_jax.errors import ConfigError, closest_first
 from armhand_jax.system import System
 from armhand_jax.worlds import _mjcf, planar
@@ -144,12 +145,7 @@ def _get(cfg, key, default=None):
     return getattr(cfg, key, default)
 
 
-def _plain(x):
-    if isinstance(x, Mapping):
-        return {k: _plain(v) for k, v in x.items()}
-    if isinstance(x, list | tuple):
-        return [_plain(v) for v in x]
-    return x
+_plain = plain  # nested mappings/sequences as plain dicts and lists
 
 
 def resolve_params(name: str, obj: str, params: Mapping | None) -> dict:
