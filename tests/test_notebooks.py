@@ -1,5 +1,5 @@
 """The notebooks run top to bottom on their small CPU settings (``SMALL = True``), so they
-cannot rot: every cell executes and the cells' own asserts hold."""
+cannot rot: every cell executes and the cells' own asserts hold (``make test-all``)."""
 
 import os
 
@@ -9,6 +9,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 NOTEBOOKS = sorted(f for f in os.listdir(os.path.join(ROOT, "notebooks")) if f.endswith(".ipynb"))
 
 
+@pytest.mark.slow  # 8.6 min cold on 2 cores (three compilations of the chapter 4 controller)
 @pytest.mark.parametrize("name", NOTEBOOKS)
 def test_notebook_executes(name, tmp_path):
     nbformat = pytest.importorskip("nbformat")

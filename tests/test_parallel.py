@@ -161,6 +161,7 @@ def _run_cli_script(tmp_path, what):
     return p
 
 
+@pytest.mark.slow  # 110 s on 2 cores; the sharded rollout and gradient test stays in CI
 def test_simulate_on_four_devices_gives_the_single_device_trajectory(tmp_path):
     """``armhand simulate --devices 4`` on 3 randomized worlds of the planar world (padded to
     4) writes the trajectory of ``--devices 1``; ``--devices 8`` on 4 is refused."""

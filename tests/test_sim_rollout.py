@@ -232,6 +232,7 @@ def test_rollout_gradient_wrt_a_gain_matches_central_differences(grads):
     np.testing.assert_allclose(float(g_s), float(np.sum(np.asarray(g_kp))), rtol=1e-10)
 
 
+@pytest.mark.slow  # a second gradient compilation without jax.checkpoint: 150 s on 2 cores
 def test_rollout_gradient_is_the_same_with_and_without_checkpointing(grads):
     """World 0 of the checkpointed batch against the same world without jax.checkpoint."""
     (_, (L, _)), (_, g_kp) = grads["f_ck"](0.0, grads["kp_raw"], grads["keys"])

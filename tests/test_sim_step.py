@@ -18,7 +18,9 @@ from armhand_jax.sim import step as sstep
 N_STEPS = 40
 
 
-@pytest.fixture(scope="module", params=["elliptic", "pyramidal"])
+# the worlds' default cone in the default suite; the pyramidal cone under `make test-all`
+@pytest.fixture(scope="module",
+                params=["elliptic", pytest.param("pyramidal", marks=pytest.mark.slow)])
 def world(request):
     m = mujoco.MjModel.from_xml_string(PINCH_XML.replace('cone="elliptic"',
                                                          f'cone="{request.param}"'))
