@@ -134,17 +134,7 @@ def test_temperature_schedules_and_their_errors():
 # (0 until 1 s, then a ramp to 1.5 at 2 s); task 1 sigma = q0 + q3 -> 2 pushes q0 past its joint
 # limit 1 until x_d has risen (the supervisor removes it, then reinserts it); task 2 is a dead
 # zone (3.38) on 0.5 - q1 with threshold 0.05; joint-limit cost (3.44) on q0, q1.
-def _x_d(t):
-    s = jnp.clip(t - 1.0, 0.0, 1.0)
-    return 1.5 * (3 * s**2 - 2 * s**3), 1.5 * (6 * s - 6 * s**2) * ((t > 1.0) & (t < 2.0))
-
-
-def _main(q, t):
-    from armhand_jax.planner import MainTask
-
-    x, xd = _x_d(t)
-    return MainTask(J=jnp.array([[0.0, 0.0, 0.0, 1.0]]), G=jnp.eye(1),
-                    error=jnp.array([x - q[3]]), xdot_d=jnp.array([xd]))
+from test_planner_supervisor import _main  # noqa: E402  (the same main task and x_d(t))
 
 
 def _toy_models():
