@@ -15,11 +15,11 @@ for s in "${steps[@]}"; do
   case $s in
     planar)
       timeout "${T_PLANAR:-170}" python3 benchmarks/throughput.py --config configs/ch4_regrasp.yaml \
-        --batch 1 1024 8192 65536 --periods 100 --repeats 3 --grad-batch 256 1024 \
-        --iterations 1 2 4 8 --json "$OUT/throughput_planar.json" 2>&1 | quiet | tail -45 ;;
+        --batch ${PLANAR_BATCH:-1 4096 65536} --periods 100 --repeats 3 \
+        --grad-batch ${GRAD_BATCH:-1024} --iterations 1 2 4 8 --json "$OUT/throughput_planar.json" 2>&1 | quiet | tail -45 ;;
     ch5)
       timeout "${T_CH5:-110}" python3 benchmarks/throughput.py --config configs/ch5_arm_hand.yaml \
-        --batch 1 1024 8192 --periods 50 --repeats 2 --grad-batch 256 --skip iterations \
+        --batch ${CH5_BATCH:-1 1024 8192} --periods 50 --repeats 2 --grad-batch 256 --skip iterations \
         --json "$OUT/throughput_ch5.json" 2>&1 | quiet | tail -30 ;;
     tune_ch4|tune_ch4_x5)
       scale=0.2; [ "$s" = tune_ch4_x5 ] && scale=5.0
