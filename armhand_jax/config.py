@@ -9,7 +9,8 @@ A config has the sections
                run (``duration`` s, ``substeps`` physics steps per control period, ``rates``
                name -> Hz for multi-rate controllers and sensors, ``seed``);
 ``sensors``    ``noise`` (bool) and the standard deviations of 4.2: ``joint_std`` (rad),
-               ``force_std`` (N), ``object_pos_std`` (m), ``object_rot_std`` (rad);
+               ``force_std`` (N), ``object_pos_std`` (m), ``object_rot_std`` (rad),
+               ``contact_pos_std`` (m, the sensed pad positions);
 ``nominal``    the controller's model mismatch of 4.2 (see ``worlds.nominal_model``);
 ``randomize``  per-world plant randomization: ``enabled`` and [low, high] scale factors of
                ``link_mass``, ``object_mass``, ``friction``, ``pad_stiffness``, ``pad_damping``,
@@ -68,6 +69,7 @@ DEFAULTS: dict = {
         "force_std": 5e-3,        # N (4.2)
         "object_pos_std": 1e-5,   # m, 0.01 mm (4.2)
         "object_rot_std": 0.01,   # rad (4.2)
+        "contact_pos_std": 1e-5,  # m, pad positions (not in the thesis; as object_pos_std)
     },
     "nominal": dict(DEFAULT_NOMINAL),
     "randomize": {
@@ -318,7 +320,7 @@ def load_config(path_or_dict: str | os.PathLike | Mapping | None = None,
     for k, v in cfg["sim"]["rates"].items():
         if isinstance(v, bool) or not isinstance(v, int | float) or v <= 0:
             raise ConfigError(f"sim.rates.{k}: expected a positive rate in Hz, got {v!r}")
-    for k in ("joint_std", "force_std", "object_pos_std", "object_rot_std"):
+    for k in ("joint_std", "force_std", "object_pos_std", "object_rot_std", "contact_pos_std"):
         if cfg["sensors"][k] < 0:
             raise ConfigError(f"sensors.{k} must be non-negative, got {cfg['sensors'][k]!r}")
     for k, v in cfg["randomize"].items():

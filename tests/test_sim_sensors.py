@@ -229,3 +229,32 @@ def test_rates_in_hz_map_onto_channels_by_their_chapter_5_names():
                         "impedance": 200})
     assert p == {"arm_joints": 0.002, "hand_joints": 0.01, "contact_force": 0.025,
                  "wrist_wrench": 0.002}
+
+
+def test_pad_positions_are_the_pad_spheres_with_noise_and_hold_with_the_contact_forces(pinch):
+    m = pinch.mj_model
+    d = _keyframe_data(m)
+    sm = sens.sensor_model(pinch, sens.Noise())
+    obs = sens.truth(sm, sens.raw_from_mujoco(sm, m, d), 0.0)
+    for i, f in enumerate(pinch.fingers):
+        g = int(sm.pad_geom[i])
+        if f.pad_joint_id < 0:
+            assert g == -1 and np.all(np.asarray(obs.pad_pos[i]) == 0)
+        else:
+            assert m.geom_type[g] == mujoco.mjtGeom.mjGEOM_SPHERE
+            np.testing.assert_allclose(obs.pad_pos[i], d.geom_xpos[g], atol=1e-12)
+    # the same from MJX data
+    mx = mjx.put_model(m)
+    dx = mjx.kinematics(mx, mjx.put_data(m, d))
+    np.testing.assert_allclose(sens.raw_from_mjx(sm, mx, dx).pad_xpos,
+                               sens.raw_from_mujoco(sm, m, d).pad_xpos, atol=1e-6)
+    keys = jax.random.split(jax.random.PRNGKey(5), 2000)
+    noisy = jax.vmap(lambda k: sens.add_noise(sm, obs, k))(keys)
+    dp = np.asarray(noisy.pad_pos - obs.pad_pos)
+    np.testing.assert_allclose(dp.std(axis=0), 1e-5, rtol=0.1)
+    # held between tactile samples, replaced when the contact-force channel samples
+    fresh = obs._replace(pad_pos=obs.pad_pos + 1.0)
+    due = {c: False for c in sens.CHANNELS}
+    np.testing.assert_array_equal(sens.hold(sm, obs, fresh, due).pad_pos, obs.pad_pos)
+    due["contact_force"] = True
+    np.testing.assert_array_equal(sens.hold(sm, obs, fresh, due).pad_pos, fresh.pad_pos)

@@ -73,6 +73,11 @@ class Obs(NamedTuple):
       wrist_wrench: (n_arms, 6) wrist force/torque [force; torque] in the world frame (zeros
         where the world has no wrist sensor).
       t: () time of the measurement, seconds.
+      pad_pos: (N, 3) world position of each fingertip pad's sphere centre, sampled with the
+        contact forces (tactile channel; zeros for fingers without a pad), or None where the
+        caller builds an Obs by hand without it. A controller that reads it instead of the
+        nominal forward kinematics locates the contacts independently of the model's link
+        lengths (``contact_points="measured"`` of the chapter 4 controller).
     """
 
     q: Array
@@ -83,6 +88,7 @@ class Obs(NamedTuple):
     normal_force: Array
     wrist_wrench: Array
     t: Array
+    pad_pos: Array | None = None
 
 
 class Command(NamedTuple):

@@ -10,7 +10,8 @@ channel         Obs fields                                      noise std (defau
 arm_joints      q, qd of the arm joints                         5e-4 rad; qd 0
 hand_joints     q, qd of the finger joints                      5e-4 rad; qd 0
 object          object_pos, object_quat, object_vel             1e-5 m (0.01 mm), 1e-2 rad
-contact_force   normal_force (k * dl of each pad joint)         5e-3 N
+contact_force   normal_force (k * dl of each pad joint),         5e-3 N;
+                pad_pos (pad sphere centres, world)              1e-5 m (not in the thesis)
 wrist_wrench    wrist_wrench (force/torque sensors, world)      5e-3 N; torque 0
 ==============  ==============================================  ===========================
 
@@ -61,6 +62,7 @@ class Noise(NamedTuple):
     force: float = 5e-3        # N, contact normal forces (4.2)
     wrench_force: float = 5e-3  # N, wrist force (as the contact forces)
     wrench_torque: float = 0.0  # N m (not given)
+    contact_pos: float = 1e-5  # m, pad positions (not given; as the object's position)
     object_rot_axes: tuple = (1.0, 1.0, 1.0)  # world axes the orientation noise acts on
 
 
@@ -114,6 +116,7 @@ class Raw(NamedTuple):
     wrist_xmat: Array    # (n_arms, 3, 3) orientation of each wrist sensor's site
     pad_k: Array         # (N,) pad stiffness (plant)
     pad_ref: Array       # (N,) pad spring reference position
+    pad_xpos: Array      # (N, 3) world position of each pad's sphere geom (zeros: no pad)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -133,6 +136,7 @@ class SensorModel:
     pad_qpos_adr: np.ndarray    # (N,) -1 where a finger has no pad
     pad_jnt: np.ndarray         # (N,) joint ids, -1 where none
     pad_sign: np.ndarray        # (N,) +1: force = k (ref - q); -1: force = k (q - ref)
+    pad_geom: np.ndarray        # (N,) sphere geom id of each pad, -1 where none
     wrist_force_adr: np.ndarray  # (n_arms,) sensordata address of the force sensor, -1: none
     wrist_torque_adr: np.ndarray
     wrist_site: np.ndarray      # (n_arms,) site id of the wrist sensor, -1: none
@@ -159,6 +163,17 @@ def _pad_sign(m: mujoco.MjModel, jid: int) -> int:
     if np.linalg.norm(out) < 1e-9:
         out = d.xpos[body] - d.xpos[int(m.body_parentid[parent])]
     return 1 if float(axis @ out) >= 0 else -1
+
+
+def _pad_sphere(m: mujoco.MjModel, jid: int) -> int:
+    """The sphere geom on the body of pad joint ``jid`` (-1: no pad or no sphere)."""
+    if jid < 0:
+        return -1
+    body = int(m.jnt_bodyid[jid])
+    for g in range(m.ngeom):
+        if m.geom_bodyid[g] == body and m.geom_type[g] == mujoco.mjtGeom.mjGEOM_SPHERE:
+            return g
+    return -1
 
 
 def _descends(m: mujoco.MjModel, b: int, root: int) -> bool:
@@ -245,13 +260,15 @@ def sensor_model(system: System, noise: Noise = Noise(), periods: Mapping | None
     pads = [f.pad_joint_id for f in system.fingers]
     pad_adr = np.array([int(m.jnt_qposadr[j]) if j >= 0 else -1 for j in pads], np.int32)
     pad_sign = np.array([_pad_sign(m, j) if j >= 0 else 1 for j in pads], np.float64)
+    pad_geom = np.array([_pad_sphere(m, j) for j in pads], np.int32)
     fa, ta, site = _wrist_sensors(system, wrist_sensors)
     ob = int(system.object_body_id)
     return SensorModel(
         n=system.n, n_arms=len(system.arms), qpos_adr=np.asarray(system.qpos_adr),
         dof_adr=np.asarray(system.dof_adr), arm_mask=arm_mask, obj_body=ob,
         obj_root=int(m.body_rootid[ob]) if ob >= 0 else -1, pad_qpos_adr=pad_adr,
-        pad_jnt=np.array(pads, np.int32), pad_sign=pad_sign, wrist_force_adr=fa,
+        pad_jnt=np.array(pads, np.int32), pad_sign=pad_sign, pad_geom=pad_geom,
+        wrist_force_adr=fa,
         wrist_torque_adr=ta, wrist_site=site, noise=noise, periods=ticks)
 
 
@@ -267,6 +284,13 @@ def _pad_params(sm: SensorModel, jnt_stiffness, qpos_spring, xp):
     return k, ref
 
 
+def _pad_xpos(sm: SensorModel, geom_xpos, xp):
+    if not np.any(sm.pad_geom >= 0):
+        return xp.zeros((len(sm.pad_geom), 3))
+    g = np.maximum(sm.pad_geom, 0)
+    return xp.where(np.asarray(sm.pad_geom >= 0)[:, None], geom_xpos[g], 0.0)
+
+
 def raw_from_mjx(sm: SensorModel, m, d) -> Raw:
     """:class:`Raw` from MJX model and data (after ``step1``)."""
     ob = max(sm.obj_body, 0)
@@ -275,7 +299,8 @@ def raw_from_mjx(sm: SensorModel, m, d) -> Raw:
     site = np.maximum(sm.wrist_site, 0)
     return Raw(qpos=d.qpos, qvel=d.qvel, obj_xpos=d.xpos[ob], obj_xquat=d.xquat[ob],
                obj_cvel=d.cvel[ob], obj_com=d.subtree_com[root], sensordata=d.sensordata,
-               wrist_xmat=d.site_xmat[site].reshape(-1, 3, 3), pad_k=k, pad_ref=ref)
+               wrist_xmat=d.site_xmat[site].reshape(-1, 3, 3), pad_k=k, pad_ref=ref,
+               pad_xpos=_pad_xpos(sm, d.geom_xpos, jnp))
 
 
 def raw_from_mujoco(sm: SensorModel, m: mujoco.MjModel, d: mujoco.MjData) -> Raw:
@@ -288,7 +313,7 @@ def raw_from_mujoco(sm: SensorModel, m: mujoco.MjModel, d: mujoco.MjData) -> Raw
                obj_xquat=d.xquat[ob].copy(), obj_cvel=d.cvel[ob].copy(),
                obj_com=d.subtree_com[root].copy(), sensordata=d.sensordata.copy(),
                wrist_xmat=d.site_xmat[site].reshape(-1, 3, 3).copy(), pad_k=np.asarray(k),
-               pad_ref=np.asarray(ref))
+               pad_ref=np.asarray(ref), pad_xpos=_pad_xpos(sm, d.geom_xpos, np))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -327,7 +352,7 @@ def truth(sm: SensorModel, raw: Raw, t) -> Obs:
     wrench = jnp.stack(wr) if wr else jnp.zeros((0, 6), dtype)
     return Obs(q=q, qd=qd, object_pos=pos, object_quat=quat, object_vel=twist,
                normal_force=fn.astype(dtype), wrist_wrench=wrench,
-               t=jnp.asarray(t, dtype))
+               t=jnp.asarray(t, dtype), pad_pos=jnp.asarray(raw.pad_xpos, dtype))
 
 
 def _gauss(key, i: int, shape, std: float, dtype):
@@ -359,12 +384,16 @@ def add_noise(sm: SensorModel, obs: Obs, key: Array) -> Obs:
         quat = obs.object_quat
     vel = obs.object_vel + _gauss(kc["object"], 2, (6,), nz.object_vel, dt)
     fn = obs.normal_force + _gauss(kc["contact_force"], 0, obs.normal_force.shape, nz.force, dt)
+    pad = obs.pad_pos
+    if pad is not None:
+        pad = pad + _gauss(kc["contact_force"], 1, pad.shape, nz.contact_pos, dt)
     nw = obs.wrist_wrench.shape[0]
     wr = obs.wrist_wrench + jnp.concatenate([
         _gauss(kc["wrist_wrench"], 0, (nw, 3), nz.wrench_force, dt),
         _gauss(kc["wrist_wrench"], 1, (nw, 3), nz.wrench_torque, dt)], axis=-1)
     return obs._replace(q=obs.q + q_noise, qd=obs.qd + qd_noise, object_pos=pos,
-                        object_quat=quat, object_vel=vel, normal_force=fn, wrist_wrench=wr)
+                        object_quat=quat, object_vel=vel, normal_force=fn, wrist_wrench=wr,
+                        pad_pos=pad)
 
 
 def hold(sm: SensorModel, held: Obs, fresh: Obs, due: Mapping[str, Any]) -> Obs:
@@ -388,7 +417,9 @@ def hold(sm: SensorModel, held: Obs, fresh: Obs, due: Mapping[str, Any]) -> Obs:
                object_vel=pick("object", fresh.object_vel, held.object_vel),
                normal_force=pick("contact_force", fresh.normal_force, held.normal_force),
                wrist_wrench=pick("wrist_wrench", fresh.wrist_wrench, held.wrist_wrench),
-               t=fresh.t)
+               t=fresh.t,
+               pad_pos=(fresh.pad_pos if held.pad_pos is None or fresh.pad_pos is None
+                        else pick("contact_force", fresh.pad_pos, held.pad_pos)))
 
 
 def sense(sm: SensorModel, raw: Raw, held: Obs | None, key: Array, tick, dt: float,

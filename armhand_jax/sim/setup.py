@@ -102,7 +102,7 @@ def noise_from_sensors(section: Mapping | None, planar: bool) -> sens.Noise:
     s = dict(section or {})
     base = sens.Noise(object_rot_axes=(0.0, 1.0, 0.0)) if planar else sens.Noise()
     keymap = {"joint_std": "q", "force_std": "force", "object_pos_std": "object_pos",
-              "object_rot_std": "object_rot"}
+              "object_rot_std": "object_rot", "contact_pos_std": "contact_pos"}
     kw = {}
     for k, v in s.items():
         if k == "noise":
