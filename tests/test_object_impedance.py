@@ -824,3 +824,68 @@ def test_rollout_gradient_through_object_impedance_is_finite_and_matches_central
     for name, (ad, fd) in results.items():
         assert abs(fd) > 1e-8, name
         assert ad == pytest.approx(fd, rel=1e-3), (name, ad, fd)
+
+
+def test_measured_pad_positions_give_the_kinematic_contacts_with_the_exact_model(planar_ctrl):
+    """contact_points="measured" (sensed pad centres, MuJoCo geom_xpos) and "kinematic" (the
+    nominal forward kinematics plus the pad compression) agree when nominal = plant."""
+    from armhand_jax import control
+
+    w, ctrl, params, sm, init, step = planar_ctrl
+    ctrl_m, params_m = control.make("object_impedance", w.system, w,
+                                    {"k_fgrad": 30.0, "k_o": 12.0, "null_stiffness": 400.0,
+                                     "contact_points": "measured"})
+    obs, d = _obs_at(w, sm)
+    pads = [mujoco.mj_name2id(w.mj_model, mujoco.mjtObj.mjOBJ_GEOM, f"pad{i}_geom")
+            for i in range(1, 5)]
+    np.testing.assert_allclose(obs.pad_pos, d.geom_xpos[pads], atol=1e-12)
+    st_k, st_m = init(params, obs), jax.jit(ctrl_m.init)(params_m, obs)
+    np.testing.assert_allclose(st_m.xi, st_k.xi, atol=1e-6)
+    _, cmd_k, info_k = step(params, st_k, obs, 0.0)
+    _, cmd_m, info_m = jax.jit(ctrl_m.step)(params_m, st_m, obs, 0.0)
+    np.testing.assert_allclose(info_m["normals"], info_k["normals"], atol=1e-5)
+    np.testing.assert_allclose(cmd_m.tau, cmd_k.tau, rtol=1e-4, atol=1e-4)
+    # an Obs built without pad positions is refused with the reason
+    with pytest.raises(InputError, match="pad_pos"):
+        ctrl_m.init(params_m, obs._replace(pad_pos=None))
+
+
+def test_following_the_object_shifts_the_damped_velocity_and_adds_the_acceleration():
+    """follow_object: M_d (pddot - a_ref) + K_d (pdot - v_ref) = K_pf p_f with the exact model."""
+    M_d, K_d, K_pf = np.array([1.0, 1.5]), np.array([900.0, 700.0]), np.array([800.0, 600.0])
+    q, qd = RNG.uniform(0.3, 1.2, size=2), RNG.normal(size=2)
+    J, Jdq = _jac2(q), _jdot_qdot2(q, qd)
+    B, c, g = _model2(q, qd)
+    p_f, v_ref, a_ref = RNG.normal(size=2) * 1e-3, RNG.normal(size=2), RNG.normal(size=2)
+    y = oi.direct_force_acceleration(jnp.array(J), jnp.array(Jdq), jnp.array(qd),
+                                     jnp.array(p_f), jnp.array(M_d), jnp.array(K_d),
+                                     jnp.array(K_pf), pdot_ref=jnp.array(v_ref),
+                                     acc_ref=jnp.array(a_ref))
+    tau = oi.direct_force_torques(*(jnp.array(x) for x in (B, c, g)), y, jnp.array(J),
+                                  jnp.zeros(2))
+    qdd = np.linalg.solve(B, np.asarray(tau) - c - g)
+    pd, pdd = J @ qd, J @ qdd + Jdq
+    np.testing.assert_allclose(M_d * (pdd - a_ref) + K_d * (pd - v_ref), K_pf * p_f,
+                               rtol=1e-9, atol=1e-8)
+
+
+def test_object_filter_is_a_first_order_lag_of_the_measured_pose(planar_ctrl):
+    from armhand_jax import control
+
+    w, ctrl, params, sm, init, step = planar_ctrl
+    T_f, dt = 0.02, float(w.mj_model.opt.timestep)
+    ctrl_f, params_f = control.make("object_impedance", w.system, w,
+                                    {"k_fgrad": 30.0, "k_o": 12.0, "object_filter": T_f})
+    obs, _ = _obs_at(w, sm)
+    st = ctrl_f.init(params_f, obs)
+    step_f = jax.jit(ctrl_f.step)
+    moved = obs._replace(object_pos=obs.object_pos + jnp.array([1e-3, 0.0, 0.0]),
+                         object_quat=jnp.array([np.cos(0.05), 0.0, np.sin(0.05), 0.0]))
+    a = dt / (T_f + dt)
+    for k in range(1, 4):
+        st, _, _ = step_f(params_f, st, moved, 0.0)
+        np.testing.assert_allclose(st.obj_pos[0] - obs.object_pos[0], 1e-3 * (1 - (1 - a) ** k),
+                                   rtol=1e-9)
+        assert abs(float(jnp.linalg.norm(st.obj_quat)) - 1.0) < 1e-12
+    with pytest.raises(InputError, match="object_filter"):
+        control.make("object_impedance", w.system, w, {"object_filter": -1.0})

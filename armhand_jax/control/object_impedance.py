@@ -374,6 +374,8 @@ def direct_force_acceleration(
     K_q0: Array | float | None = None,
     damping: float = 0.0,
     null_acc: Array | None = None,
+    pdot_ref: Array | None = None,
+    acc_ref: Array | None = None,
 ) -> Array:
     """Joint acceleration command y (n,) of the direct force controller, (4.6) or (4.7).
 
@@ -389,7 +391,11 @@ def direct_force_acceleration(
     pseudo-inverse; > 0 keeps y and its gradient finite at singular J_p, at the price of a task
     error of order lambda^2); null_acc: optional (n,) extra internal-motion acceleration a_0,
     projected as + N(J_p) a_0 (not in the thesis; e.g. a posture spring, see
-    :func:`object_impedance`).
+    :func:`object_impedance`); pdot_ref, acc_ref: optional (m,) reference velocity and
+    acceleration of the fingertips (not in the thesis, which damps the absolute fingertip
+    velocity): the law becomes M_d (pddot - acc_ref) + K_d (pdot - pdot_ref) = K_pf p_f, e.g.
+    with the velocity and acceleration of the object's material points at the contacts, so
+    that the fingers follow a moving object instead of braking against it.
 
     With the exact model the closed loop is M_d pddot + K_d pdot = K_pf p_f, (B.8).
     """
@@ -418,7 +424,13 @@ def direct_force_acceleration(
         raise InputError(f"damping must be >= 0, got {damping}")
 
     pdot = J_p @ qdot
+    if pdot_ref is not None:
+        _require("pdot_ref", pdot_ref, (m,))
+        pdot = pdot - pdot_ref
     a = (K_pf * p_f - K_d * pdot) / M_d - Jdot_qdot  # task acceleration, (m,)
+    if acc_ref is not None:
+        _require("acc_ref", acc_ref, (m,))
+        a = a + acc_ref
     if m == n and damping == 0.0:
         return jnp.linalg.solve(J_p, a)
     J_pinv = damped_pinv(J_p, damping)
@@ -541,6 +553,7 @@ def control_law(
     length_unit: float = 1.0,
     null_acc: Array | None = None,
     tangential_weight: float = 1.0,
+    follow_object: bool = False,
 ) -> tuple[Array, dict[str, Array]]:
     """Joint torques (n,) of the chapter 4 controller, (4.1)-(4.7), and its intermediate values.
 
@@ -557,6 +570,11 @@ def control_law(
     ``null_acc`` (n,): optional internal-motion acceleration of :func:`direct_force_acceleration`.
     ``tangential_weight`` (static): w_t of :func:`contact_weights` for the weighted
     pseudo-inverse of G (1: the plain pseudo-inverse of (4.1)).
+    ``follow_object`` (static; not in the thesis): damp the fingertips' velocity relative to
+    the object's material points at the contacts, v_o + w_o x r_j (measured twist), and feed
+    forward their desired acceleration vdot_od + wdot_od x r_j, instead of damping the
+    absolute fingertip velocity as (4.6) does (``pdot_ref``/``acc_ref`` of
+    :func:`direct_force_acceleration`).
 
     Returns (tau, info) with info: h_delta (6,), wrench (6,), f_cEd, f_cId, f_cd (3N,), p_fc,
     p_fnabla (N d,), y (n,).
@@ -579,11 +597,17 @@ def control_law(
     J_p = fingers.J_p[rows]
     m, n = _shape(J_p)
     per_coord = lambda g: jnp.repeat(g, len(dims))  # noqa: E731  (N,) -> (N d,)
+    pdot_ref = acc_ref = None
+    if follow_object:
+        v_pts = obj.v_o[None, :3] + jnp.cross(obj.v_o[None, 3:], contacts.r)
+        a_pts = target.vdot_od[None, :3] + jnp.cross(target.vdot_od[None, 3:], contacts.r)
+        pdot_ref = jnp.reshape(v_pts, (-1,))[rows]
+        acc_ref = jnp.reshape(a_pts, (-1,))[rows]
     y = direct_force_acceleration(
         J_p, fingers.Jdot_qdot[rows], fingers.qdot, p_fc + p_fnabla,
         per_coord(gains.M_d), per_coord(gains.K_d), per_coord(gains.K_pf),
         K_q0=gains.K_q0 if m < n else None, damping=damping,
-        null_acc=null_acc if m < n else None,
+        null_acc=null_acc if m < n else None, pdot_ref=pdot_ref, acc_ref=acc_ref,
     )
     tau = direct_force_torques(fingers.B, fingers.c, fingers.g, y, fingers.J_c[rows], f_c)
     info = dict(h_delta=obj_level["h_delta"], wrench=obj_level["wrench"],
@@ -694,12 +718,16 @@ def object_target(traj: ObjectTrajectory, p0: Array, R0: Array, t: Array) -> Obj
 class ObjectImpedanceState(NamedTuple):
     """State of the chapter 4 controller: xi (N, dim) the contacts' chart coordinates (the warm
     start of the projection); p0 (3,), R0 (3, 3) the object pose the trajectory starts from;
-    q_ref (n,) the joints measured at init (the posture of the optional null-space spring)."""
+    q_ref (n,) the joints measured at init (the posture of the optional null-space spring);
+    obj_pos (3,), obj_quat (4,) the low-pass filtered object pose (``object_filter``; the raw
+    measurement when the filter is off)."""
 
     xi: Array
     p0: Array
     R0: Array
     q_ref: Array
+    obj_pos: Array
+    obj_quat: Array
 
 
 def _pad_geometry(system) -> tuple[np.ndarray, np.ndarray]:
@@ -785,6 +813,9 @@ def object_impedance(
     length_unit: float = 1e-3,
     null_stiffness: float = 0.0,
     tangential_weight: float = 1.0,
+    contact_points: str = "kinematic",
+    object_filter: float = 0.0,
+    follow_object: bool = False,
 ):
     """The chapter 4 controller (4.1)-(4.7) as a :class:`~armhand_jax.control.base.Controller`;
     returns ``(controller, params)``.
@@ -822,6 +853,23 @@ def object_impedance(
         integrate every unmodelled torque (friction, the 90 % link masses) into a drift.
       tangential_weight: w_t of :func:`contact_weights`: the weighted pseudo-inverse (2.70) of
         G in (4.1) and 4.2.1 (1, the default: the plain pseudo-inverse as printed).
+      contact_points: where the pad sphere centres, and so the contact points and normals, come
+        from: ``"kinematic"`` (default) the nominal forward kinematics and the measured pad
+        compression; ``"measured"`` the sensed pad positions ``obs.pad_pos`` (tactile channel,
+        :mod:`armhand_jax.sim.sensors`). With the link-length mismatch of 4.2 (links 3 and 7
+        at 95 % and 105 %) the kinematic estimate is off by about 3 mm, which near the ends of
+        the minor axis of the 4.2 ellipse (curvature a / b^2 = 89 1/m) turns the normals by up
+        to 15 degrees.
+      object_filter: time constant T_f (s) of a first-order low-pass filter on the measured
+        object pose (position and orientation quaternion, renormalised), x_f += (dt / (T_f +
+        dt)) (x - x_f); 0 (default) is off. Not in the thesis: with its 0.01 rad orientation
+        noise the contact normals, computed in the measured object frame, jitter by several
+        degrees every period, and so do the desired forces.
+      follow_object: the finger law damps the fingertips' velocity relative to the object's
+        contact points and feeds forward the planned object acceleration (``follow_object``
+        of :func:`control_law`); False (default) is (4.6) as printed, which damps the absolute
+        fingertip velocity, so that during the 4.2.2 motion (up to 84 mm/s) the fingers brake
+        against the object and slide along its surface.
 
     Returns:
       ``(controller, params)``; ``params`` is a :class:`Gains` of raw log-gains
@@ -867,6 +915,13 @@ def object_impedance(
                          f"{tangential_weight}")
     if not null_stiffness >= 0:
         raise InputError(f"object_impedance: null_stiffness must be >= 0, got {null_stiffness}")
+    object_filter = float(object_filter)
+    if not object_filter >= 0:
+        raise InputError(f"object_impedance: object_filter must be >= 0, got {object_filter}")
+    alpha = 1.0 if object_filter == 0 else dt / (object_filter + dt)
+    if contact_points not in ("kinematic", "measured"):
+        raise InputError(f"object_impedance: contact_points must be 'kinematic' or 'measured', "
+                         f"got {contact_points!r}")
     start = None if object_start is None else np.asarray(object_start, dtype=float)
     if start is not None and start.shape != (3,):
         raise InputError(f"object_impedance: object_start must have shape (3,), got "
@@ -898,13 +953,18 @@ def object_impedance(
 
     def sphere_centres(obs, tip_pos, tip_rot):
         """(N, 3) pad sphere centres, object body frame."""
+        R_o = quat_to_mat(obs.object_quat)
+        if contact_points == "measured":
+            if obs.pad_pos is None:
+                raise InputError("object_impedance: contact_points='measured' needs obs.pad_pos "
+                                 "(the tactile channel of armhand_jax.sim.sensors)")
+            return (obs.pad_pos - obs.object_pos) @ R_o
         mx = system.model
         k_pad = jnp.where(jnp.asarray(has_pad), mx.jnt_stiffness[jnp.asarray(pad_jnt)], 1.0)
         dl = jnp.where(jnp.asarray(has_pad), obs.normal_force / k_pad, 0.0)
         local = jnp.asarray(pad_c0, tip_pos.dtype) - dl[:, None] * jnp.asarray(pad_axis,
                                                                                tip_pos.dtype)
         s_world = tip_pos + jnp.einsum("nij,nj->ni", tip_rot, local)
-        R_o = quat_to_mat(obs.object_quat)
         return (s_world - obs.object_pos) @ R_o
 
     def init(params, obs) -> ObjectImpedanceState:
@@ -912,10 +972,23 @@ def object_impedance(
         xi = initial_contacts(chart, sphere_centres(obs, tip_pos, tip_rot))
         o = object_model(obs)
         p0 = o.p_o if start is None else jnp.asarray(start, o.p_o.dtype)
-        return ObjectImpedanceState(xi=xi, p0=p0, R0=o.R_o, q_ref=obs.q)
+        return ObjectImpedanceState(xi=xi, p0=p0, R0=o.R_o, q_ref=obs.q,
+                                    obj_pos=obs.object_pos, obj_quat=obs.object_quat)
+
+    def filtered(state, obs):
+        """obs with the object pose low-pass filtered (``object_filter``), and the new filter
+        state (position, quaternion)."""
+        if alpha == 1.0:
+            return obs, obs.object_pos, obs.object_quat
+        pos = state.obj_pos + alpha * (obs.object_pos - state.obj_pos)
+        qm = obs.object_quat * jnp.where(jnp.dot(obs.object_quat, state.obj_quat) < 0, -1.0, 1.0)
+        quat = state.obj_quat + alpha * (qm - state.obj_quat)
+        quat = quat / safe_norm(quat)
+        return obs._replace(object_pos=pos, object_quat=quat), pos, quat
 
     def step(params, state: ObjectImpedanceState, obs, t):
         g = params_to_gains(params)
+        obs, f_pos, f_quat = filtered(state, obs)
         (tip_pos, tip_rot, J_p), (_, _, J_dot) = jax.jvp(kin, (obs.q,), (obs.qd,))
         obj = object_model(obs)
         xi = project_to_surface(chart, sphere_centres(obs, tip_pos, tip_rot), state.xi,
@@ -933,7 +1006,8 @@ def object_impedance(
         tau, info = control_law(g, obj, target, ContactTerms(r, normals, f_c, f_nabla), fingers,
                                 planar=planar, damping=damping, grasp_damping=grasp_damping,
                                 length_unit=length_unit, null_acc=null_acc,
-                                tangential_weight=tangential_weight)
+                                tangential_weight=tangential_weight,
+                                follow_object=bool(follow_object))
         f_nd = -jnp.sum(info["f_cd"].reshape(N, 3) * normals, axis=1)
         eta, eps = orientation_error(obj.R_o, target.R_od)
         info = dict(info, grasp_cost=U, f_nabla=f_nabla, xi=xi, contact_points=r + obj.p_o,
@@ -943,7 +1017,7 @@ def object_impedance(
                     object_position_error=target.p_od - obj.p_o,
                     object_orientation_error=2.0 * jnp.arctan2(safe_norm(eps), jnp.abs(eta)),
                     tau=tau)
-        new = state._replace(xi=xi)
+        new = state._replace(xi=xi, obj_pos=f_pos, obj_quat=f_quat)
         return new, Command(tau=tau, ctrl=jnp.zeros((nu,), tau.dtype)), info
 
     return Controller(init=init, step=step, period=dt, name="object_impedance"), params
