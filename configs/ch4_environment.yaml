@@ -18,6 +18,12 @@ world:
       # printed as 10 kg m^2: a typo (7000 times a uniform elliptic plate of this mass and size,
       # m (a^2 + b^2) / 4 = 1.42e-3 kg m^2; probably 10 kg cm^2). null: the uniform plate.
       inertia: null
+    # Pad-object Coulomb friction. The thesis's contact model has "a constant static and a
+    # viscous term" it does not quantify; the controller measures normal forces only, so
+    # friction is an unmodelled disturbance of the sliding fingers. Regrasp (noise and nominal
+    # mismatch on, 3 s, CPU MuJoCo): mu = 0: force error 0.31 N; 0.1: 1.27 N, object within
+    # 3.6 mm; 0.5 (the world's default): diverges at 1.9 s.
+    friction: 0.1
     grasp:
       # the optimal (symmetric) contacts: sum of normals and of moments vanish, U = 0
       xi: [2.2416, 4.0416, 0.9, -0.9]
@@ -88,6 +94,12 @@ controller:
     # sliding fingers pushes the object 50-70 mm sideways. w_t = 100 puts the wrench on the
     # normal components.
     tangential_weight: 100.0
+    # Contact points from the sensed pad positions (tactile channel, 1e-5 m noise) instead of
+    # the nominal kinematics: with links 3 and 7 at 95 % / 105 % the kinematic estimate is off
+    # by about 3 mm, which near the ends of the minor axis (curvature 89 1/m) turns the normals
+    # by up to 15 degrees (regrasp with the kinematic estimate, friction 0: normal-force error
+    # 3.0 N, object drifting 5 mm; measured: 0.31 N, 0.78 mm).
+    contact_points: measured
     trajectory:               # the task's motion, for the controller (4.2.2)
       displacement: [0.05, 0.10, 0.0]
       t_start: 0.5

@@ -147,7 +147,8 @@ def test_plots_are_written(tmp_path):
 
 def test_regrasp_closed_loop_does_not_diverge_in_mujoco():
     """The regrasp config (object_impedance, thesis noise and nominal mismatch) for 0.3 s in
-    CPU MuJoCo: no divergence, the grasp cost falls, the object stays within 15 mm."""
+    CPU MuJoCo: no divergence, the grasp cost falls below 5 % of its start, the object stays
+    within the 5 mm aim of issue 5."""
     from armhand_jax.config import load_config
     from armhand_jax.sim import world_keys
     from armhand_jax.sim.setup import from_config
@@ -167,5 +168,6 @@ def test_regrasp_closed_loop_does_not_diverge_in_mujoco():
         traj[f"info.{k}"] = np.asarray(v)[None]
     ev = ch4.evaluate(cfg, traj, st)["worlds"][0]
     assert np.isfinite(np.asarray(lg.q)).all()
-    assert ev["grasp_cost_final"] < 0.5 * ev["grasp_cost_initial"]
-    assert ev["object_position_error_max_m"] < 15e-3
+    assert ev["grasp_cost_final"] < 0.05 * ev["grasp_cost_initial"]
+    assert ev["object_position_error_max_m"] < 5e-3
+    assert not ev["contact_lost"]
