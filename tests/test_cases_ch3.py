@@ -127,6 +127,7 @@ def test_evaluator_without_the_planners_info_reports_the_plant_metrics_only(worl
     assert "normal_force_error_final_N" in m and "stack_history" not in m
 
 
+@pytest.mark.slow  # 86 s on 2 cores (controller compile)
 def test_configured_controller_runs_a_few_periods_on_mujoco_and_logs_its_info(tmp_path):
     """The config's controller is the planner (3.20) + parallel force/pose law (3.21): a few
     control periods from the initial grasp on CPU MuJoCo, with its info in the trajectory and

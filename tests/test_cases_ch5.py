@@ -208,6 +208,7 @@ def test_task_section_errors_name_the_key(task, message):
         ch5.task_of({"task": task})
 
 
+@pytest.mark.slow  # 67 s on 2 cores (controller compile)
 def test_config_runs_the_chapter_5_controller_closed_loop_in_cpu_mujoco(tmp_path):
     # A few control periods of configs/ch5_arm_hand.yaml through ``armhand simulate``: the
     # wrist_impedance controller, the case's metrics in metrics.json and its figures.

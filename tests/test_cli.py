@@ -69,7 +69,13 @@ def test_same_seed_gives_the_same_trajectory_file_contents(tmp_path):
         assert np.array_equal(ta[k], tb[k]), k
 
 
-@pytest.mark.parametrize("config", CONFIGS, ids=[os.path.basename(c) for c in CONFIGS])
+# the ch4 configs in the default suite (they share the planar world); the others under
+# `make test-all` (about 20 s each on 2 cores)
+_PD_CONFIGS = [c if "ch4_" in os.path.basename(c) else pytest.param(c, marks=pytest.mark.slow)
+               for c in CONFIGS]
+
+
+@pytest.mark.parametrize("config", _PD_CONFIGS, ids=[os.path.basename(c) for c in CONFIGS])
 def test_every_config_runs_under_pd_hold_and_holds_its_grasp(tmp_path, config):
     """``--set controller=pd_hold`` works for every world; the grasp holds (object within
     2 mm over 20 ms) except in ch4_environment, whose literal rest pose pulls the object with

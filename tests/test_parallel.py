@@ -78,6 +78,7 @@ SCRIPT = textwrap.dedent(
 )
 
 
+@pytest.mark.slow  # 68 s on 2 cores; the four-device tune iteration stays in the default suite
 def test_sharded_rollout_and_gradient_equal_single_device_on_four_cpu_devices(tmp_path):
     env = dict(os.environ)
     env["XLA_FLAGS"] = "--xla_force_host_platform_device_count=4"

@@ -95,6 +95,8 @@ def _loss_fn(step_fn, mx, dx, n=30):
     return loss
 
 
+# 117 s on 2 cores; the rollout gradient against central differences stays in the default suite
+@pytest.mark.slow
 def test_reverse_gradient_matches_central_differences_and_mjx_forward_mode(world):
     """d(loss)/d(arm damping) through 30 contact steps: reverse mode through the fixed-count
     solver = central differences (eps 1e-6, float64) = forward mode through MJX's own

@@ -37,6 +37,9 @@ def _log(traj, w=0):
                diverged=traj["diverged"][w], info={})
 
 
+# MJX compile of the planar world: 100 s on 2 cores; the pinch world agreement stays in the
+# default suite
+@pytest.mark.slow
 def test_mjx_and_mujoco_agree_on_the_planar_world_under_pd_hold_over_half_a_second(runs):
     """Object position within 0.5 mm and pad normal forces within 5 % over 0.5 s (records every
     25 ms), the bound of issue 4; both runs hold the ellipse (no divergence, no lost contact)."""
@@ -52,6 +55,7 @@ def test_mjx_and_mujoco_agree_on_the_planar_world_under_pd_hold_over_half_a_seco
     assert np.all(b["normal_force"] > 1.0)  # the grasp squeezes in both engines
 
 
+@pytest.mark.slow  # shares the planar MJX run above
 def test_simulate_records_timing_device_and_per_world_metrics(runs):
     for engine, (_d, traj, m) in runs.items():
         assert m["engine"] == engine and m["n_worlds"] == 1 and not m["noise"]

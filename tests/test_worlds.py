@@ -487,6 +487,7 @@ def _mjx_matches_mujoco(world, steps=10):
     assert np.sum(dist < 0) == d.ncon
 
 
+@pytest.mark.slow  # 26 s on 2 cores (MJX compile of the mesh ellipse)
 def test_mjx_steps_the_planar_ellipse_world_like_mujoco(ellipse_world):
     _mjx_matches_mujoco(ellipse_world)
 

@@ -473,6 +473,7 @@ def test_controller_is_registered_and_rejects_unknown_options(seven_arm):
     np.testing.assert_allclose(np.asarray(positive(params["arm"].impedance.K_p)), 500.0)
 
 
+@pytest.mark.slow  # 45 s on 2 cores
 def test_wam_grasp_is_held_at_the_set_points_through_the_world_motors():
     # The chapter 5 world: coupled fingers (meta couplings), motors (actuation matrix), pads;
     # the plant is its own nominal model here, noise off, 0.4 s of the grasp phase.
