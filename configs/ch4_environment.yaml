@@ -104,6 +104,10 @@ controller:
       displacement: [0.05, 0.10, 0.0]
       t_start: 0.5
       t_end: 3.0
+# Not reproduced: this run diverges at 0.07 s. The printed rest pose x_r = [0, 60] mm lies
+# 90 mm below the object's start, so K_e pulls 450 N at t = 0, far beyond the 10 N grasp. And
+# as in ch4_object_motion (which diverges after 20-30 mm of the motion), the printed motion
+# leaves the workspace of this world's chains: see the note there.
 task:
   case: environment
   trajectory:                 # smooth (quintic) point-to-point motion of the object CoG
