@@ -95,8 +95,9 @@ controller:
       t_start: 0.5
       t_end: 3.0
 # Not reproduced: this run diverges (object motion at 1.7 s, after 20-30 mm of the motion).
-# The printed motion leaves the workspace of this world's chains (Table 4.1 links, arm bases
-# at x = -+0.22 m, z = -0.02 m): the world builder's grasp placement finds no joint solution
+# The printed motion seems to leave the workspace of this world's chains (Table 4.1 links, arm
+# bases at x = -+0.22 m, z = -0.02 m): the world builder's grasp placement (damped least
+# squares, a local method, so not a proof) finds no joint solution
 # for the grasp at [50, 250] mm, nor at [0, 200] mm, and over a grid of arm bases (x 0.12-
 # 0.22 m, z -0.02-0.08 m) none reaches both the start and the end. In the runs the fingers
 # follow the object until an arm's elbow or a two-joint finger passes through its stretched,
