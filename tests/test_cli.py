@@ -60,6 +60,7 @@ def test_pd_hold_at_the_initial_grasp_commands_the_worlds_holding_controls(tmp_p
     np.testing.assert_array_equal(traj["tau"][0, 0], 0.0)  # all through the motors
 
 
+@pytest.mark.slow  # 21 s; bit-for-bit reproducibility of the engine stays in test_sim_rollout
 def test_same_seed_gives_the_same_trajectory_file_contents(tmp_path):
     a, b = tmp_path / "a", tmp_path / "b"
     for d in (a, b):
