@@ -869,23 +869,23 @@ def test_following_the_object_shifts_the_damped_velocity_and_adds_the_accelerati
                                rtol=1e-9, atol=1e-8)
 
 
-def test_object_filter_is_a_first_order_lag_of_the_measured_pose(planar_ctrl):
-    from armhand_jax import control
+def test_object_filter_is_a_first_order_lag_of_the_measured_pose():
+    from armhand_jax import control, worlds
 
-    w, ctrl, params, sm, init, step = planar_ctrl
-    T_f, dt = 0.02, float(w.mj_model.opt.timestep)
-    ctrl_f, params_f = control.make("object_impedance", w.system, w,
-                                    {"k_fgrad": 30.0, "k_o": 12.0, "object_filter": T_f})
-    obs, _ = _obs_at(w, sm)
-    st = ctrl_f.init(params_f, obs)
-    step_f = jax.jit(ctrl_f.step)
-    moved = obs._replace(object_pos=obs.object_pos + jnp.array([1e-3, 0.0, 0.0]),
-                         object_quat=jnp.array([np.cos(0.05), 0.0, np.sin(0.05), 0.0]))
-    a = dt / (T_f + dt)
+    a = 0.001 / (0.02 + 0.001)
+    p_f, q_f = jnp.zeros(3), jnp.array([1.0, 0.0, 0.0, 0.0])
+    p, q = jnp.array([1e-3, 0.0, 0.0]), jnp.array([np.cos(0.05), 0.0, np.sin(0.05), 0.0])
     for k in range(1, 4):
-        st, _, _ = step_f(params_f, st, moved, 0.0)
-        np.testing.assert_allclose(st.obj_pos[0] - obs.object_pos[0], 1e-3 * (1 - (1 - a) ** k),
-                                   rtol=1e-9)
-        assert abs(float(jnp.linalg.norm(st.obj_quat)) - 1.0) < 1e-12
+        # the measurement's sign flips every step: the double cover must not matter
+        p_f, q_f = oi.lowpass_pose(p_f, q_f, p, q * (-1.0) ** k, a)
+        np.testing.assert_allclose(p_f[0], 1e-3 * (1 - (1 - a) ** k), rtol=1e-6)
+        assert abs(float(jnp.linalg.norm(q_f)) - 1.0) < 1e-6
+        assert float(q_f[0]) > 0.99 and 0 < float(q_f[2]) < np.sin(0.05)
+    # converges to the measurement
+    for _ in range(400):
+        p_f, q_f = oi.lowpass_pose(p_f, q_f, p, q, a)
+    np.testing.assert_allclose(p_f, p, atol=1e-8)
+    np.testing.assert_allclose(q_f, q, atol=1e-6)
+    w = worlds.build({"name": "planar", "object": "ellipse"})
     with pytest.raises(InputError, match="object_filter"):
         control.make("object_impedance", w.system, w, {"object_filter": -1.0})

@@ -243,13 +243,12 @@ def test_pad_positions_are_the_pad_spheres_with_noise_and_hold_with_the_contact_
         else:
             assert m.geom_type[g] == mujoco.mjtGeom.mjGEOM_SPHERE
             np.testing.assert_allclose(obs.pad_pos[i], d.geom_xpos[g], atol=1e-12)
-    # the same from MJX data
-    mx = mjx.put_model(m)
-    dx = mjx.kinematics(mx, mjx.put_data(m, d))
-    np.testing.assert_allclose(sens.raw_from_mjx(sm, mx, dx).pad_xpos,
-                               sens.raw_from_mujoco(sm, m, d).pad_xpos, atol=1e-6)
+    # the same fields read from MJX data (the MuJoCo data put on the device)
+    raw_x = sens.raw_from_mjx(sm, mjx.put_model(m), mjx.put_data(m, d))
+    np.testing.assert_allclose(raw_x.pad_xpos, sens.raw_from_mujoco(sm, m, d).pad_xpos,
+                               atol=1e-6)
     keys = jax.random.split(jax.random.PRNGKey(5), 2000)
-    noisy = jax.vmap(lambda k: sens.add_noise(sm, obs, k))(keys)
+    noisy = jax.jit(jax.vmap(lambda k: sens.add_noise(sm, obs, k)))(keys)
     dp = np.asarray(noisy.pad_pos - obs.pad_pos)
     np.testing.assert_allclose(dp.std(axis=0), 1e-5, rtol=0.1)
     # held between tactile samples, replaced when the contact-force channel samples

@@ -730,6 +730,18 @@ class ObjectImpedanceState(NamedTuple):
     obj_quat: Array
 
 
+def lowpass_pose(pos_f: Array, quat_f: Array, pos: Array, quat: Array,
+                 alpha: Array | float) -> tuple[Array, Array]:
+    """One step of the first-order low-pass filter on a measured pose (``object_filter`` of
+    :func:`object_impedance`): pos_f + alpha (pos - pos_f), and the same on the quaternion
+    (its sign chosen on the filter's side of the double cover), renormalised. pos_f, pos: (3,);
+    quat_f, quat: (4,) [w, x, y, z]; alpha = dt / (T_f + dt) in (0, 1]."""
+    p = pos_f + alpha * (pos - pos_f)
+    qm = quat * jnp.where(jnp.dot(quat, quat_f) < 0, -1.0, 1.0)
+    q = quat_f + alpha * (qm - quat_f)
+    return p, q / safe_norm(q)
+
+
 def _pad_geometry(system) -> tuple[np.ndarray, np.ndarray]:
     """Per finger, in its tip-site frame: the pad sphere's centre at zero compression (N, 3) and
     the unit slide direction from the tip towards the sphere (N, 3); zeros without a pad."""
@@ -980,10 +992,8 @@ def object_impedance(
         state (position, quaternion)."""
         if alpha == 1.0:
             return obs, obs.object_pos, obs.object_quat
-        pos = state.obj_pos + alpha * (obs.object_pos - state.obj_pos)
-        qm = obs.object_quat * jnp.where(jnp.dot(obs.object_quat, state.obj_quat) < 0, -1.0, 1.0)
-        quat = state.obj_quat + alpha * (qm - state.obj_quat)
-        quat = quat / safe_norm(quat)
+        pos, quat = lowpass_pose(state.obj_pos, state.obj_quat, obs.object_pos,
+                                 obs.object_quat, alpha)
         return obs._replace(object_pos=pos, object_quat=quat), pos, quat
 
     def step(params, state: ObjectImpedanceState, obs, t):
