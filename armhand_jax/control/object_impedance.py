@@ -747,6 +747,8 @@ def _pad_geometry(system) -> tuple[np.ndarray, np.ndarray]:
     the unit slide direction from the tip towards the sphere (N, 3); zeros without a pad."""
     import mujoco
 
+    from armhand_jax.sim.sensors import pad_sphere_geom
+
     m = system.mj_model
     d = mujoco.MjData(m)
     mujoco.mj_kinematics(m, d)
@@ -758,13 +760,11 @@ def _pad_geometry(system) -> tuple[np.ndarray, np.ndarray]:
             centres.append(np.zeros(3))
             axes.append(np.zeros(3))
             continue
-        body = int(m.jnt_bodyid[f.pad_joint_id])
-        spheres = [g for g in range(m.ngeom) if m.geom_bodyid[g] == body
-                   and m.geom_type[g] == mujoco.mjtGeom.mjGEOM_SPHERE]
-        if not spheres:
+        sphere = pad_sphere_geom(m, f.pad_joint_id)
+        if sphere < 0:
             raise InputError(f"finger {f.name!r}: its pad body has no sphere geom to take the "
                              "contact point from")
-        c0 = R_s.T @ (d.geom_xpos[spheres[0]] - p_s)
+        c0 = R_s.T @ (d.geom_xpos[sphere] - p_s)
         a = R_s.T @ d.xaxis[f.pad_joint_id]
         a = a * (1.0 if a @ c0 >= 0 else -1.0)
         centres.append(c0)

@@ -165,7 +165,7 @@ def _pad_sign(m: mujoco.MjModel, jid: int) -> int:
     return 1 if float(axis @ out) >= 0 else -1
 
 
-def _pad_sphere(m: mujoco.MjModel, jid: int) -> int:
+def pad_sphere_geom(m: mujoco.MjModel, jid: int) -> int:
     """The sphere geom on the body of pad joint ``jid`` (-1: no pad or no sphere)."""
     if jid < 0:
         return -1
@@ -260,7 +260,7 @@ def sensor_model(system: System, noise: Noise = Noise(), periods: Mapping | None
     pads = [f.pad_joint_id for f in system.fingers]
     pad_adr = np.array([int(m.jnt_qposadr[j]) if j >= 0 else -1 for j in pads], np.int32)
     pad_sign = np.array([_pad_sign(m, j) if j >= 0 else 1 for j in pads], np.float64)
-    pad_geom = np.array([_pad_sphere(m, j) for j in pads], np.int32)
+    pad_geom = np.array([pad_sphere_geom(m, j) for j in pads], np.int32)
     fa, ta, site = _wrist_sensors(system, wrist_sensors)
     ob = int(system.object_body_id)
     return SensorModel(
