@@ -2,7 +2,8 @@
 # The figures of benchmarks/RESULTS.md that need a GPU, in one device session (each step under
 # its own time limit, so a slow one leaves the others their share; every script writes its JSON
 # as it goes). Usage: OUT=dir bash benchmarks/device_run.sh [steps...]
-# steps: planar ch5 tune_ch4 tune_ch4_x5 compare_ch4 (default: all, in that order)
+# steps: planar sweep grad_diag ch5 tune_ch4 tune_ch4_x5 compare_ch4 (default: planar tune_ch4
+# ch5 tune_ch4_x5 compare_ch4, in that order)
 set -u
 OUT=${OUT:-runs/device}
 mkdir -p "$OUT"
@@ -17,16 +18,29 @@ for s in "${steps[@]}"; do
       timeout "${T_PLANAR:-170}" python3 benchmarks/throughput.py --config configs/ch4_regrasp.yaml \
         --batch ${PLANAR_BATCH:-1 4096 65536} --periods 100 --repeats 3 \
         --grad-batch ${GRAD_BATCH:-1024} --iterations 1 2 4 8 --json "$OUT/throughput_planar.json" 2>&1 | quiet | tail -45 ;;
+    sweep)  # solver iterations at the largest batch only (MJX throughput and MJX-MuJoCo agreement)
+      timeout "${T_SWEEP:-300}" python3 benchmarks/throughput.py --config configs/ch4_regrasp.yaml \
+        --batch ${SWEEP_BATCH:-65536} --periods 100 --repeats 3 --iterations 1 2 4 8 \
+        --skip mjx physics cpu grad --json "$OUT/throughput_planar_sweep.json" 2>&1 | quiet | tail -12 ;;
+    grad_diag)  # the 1 s planar gradient per world, default and highest matmul precision
+      for prec in default highest; do
+        timeout "${T_GRAD:-280}" python3 benchmarks/throughput.py --config configs/ch4_regrasp.yaml \
+          --batch 1 --grad-batch ${GRAD_BATCH:-1024} --repeats 1 --grad-per-world \
+          --matmul-precision $prec --skip mjx physics cpu iterations \
+          --json "$OUT/throughput_planar_grad_$prec.json" 2>&1 | quiet | tail -6
+      done ;;
     ch5)
       timeout "${T_CH5:-110}" python3 benchmarks/throughput.py --config configs/ch5_arm_hand.yaml \
         --batch ${CH5_BATCH:-1 1024 8192} --periods 50 --repeats 2 --grad-batch 256 --skip iterations \
         --json "$OUT/throughput_ch5.json" 2>&1 | quiet | tail -30 ;;
     tune_ch4|tune_ch4_x5)
       scale=0.2; [ "$s" = tune_ch4_x5 ] && scale=5.0
+      JAX_DEFAULT_MATMUL_PRECISION=${TUNE_PRECISION:-highest} \
       timeout "${T_TUNE:-240}" python3 -m armhand_jax.cli tune configs/ch4_regrasp.yaml \
         --worlds "${TUNE_WORLDS:-1024}" --iterations "${TUNE_ITERS:-50}" \
         --duration "${TUNE_DURATION:-0.2}" --start-scale $scale --no-progress \
         --out "$OUT/$s" 2>&1 | quiet | tail -8
+      JAX_DEFAULT_MATMUL_PRECISION=${TUNE_PRECISION:-highest} \
       timeout 120 python3 -m armhand_jax.cli validate configs/ch4_regrasp.yaml \
         --params "$OUT/$s/params.json" --worlds 8 --duration "${TUNE_DURATION:-0.2}" \
         --out "$OUT/$s/validate" 2>&1 | quiet | tail -5 ;;

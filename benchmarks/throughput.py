@@ -201,9 +201,14 @@ def bench_cpu(st, config, overrides, periods, workers, worlds_per_worker):
 
 
 # ----------------------------------------------------------------------------------------------
-def bench_grad(st, batch, seconds, repeats, devices=1):
+def bench_grad(st, batch, seconds, repeats, devices=1, per_world=False):
     """Gradient of a rollout loss (final object position error) w.r.t. the pd_hold gains, the
-    worlds split over ``devices`` (the mean and its gradient reduced across them by XLA)."""
+    worlds split over ``devices`` (the mean and its gradient reduced across them by XLA).
+
+    ``per_world``: take each world's own gradient (``vmap`` of ``value_and_grad``; the same
+    backward pass, the reduction after it) and report how many worlds' gradients are not
+    finite, the first such world indices, and whether those worlds had diverged -- the
+    diagnosis of a non-finite batch gradient."""
     import jax
     import jax.numpy as jnp
     import numpy as np
@@ -219,17 +224,32 @@ def bench_grad(st, batch, seconds, repeats, devices=1):
     models, keys = parallel.place(parallel.pad_worlds((models, keys), (axes, 0), mesh.size),
                                   (axes, 0), mesh)
     q0 = np.asarray(st.world.qpos0)
-    f = parallel.map_worlds(functools.partial(eng.rollout, n_logs=n), mesh,
-                            (None, axes, None, None, 0))
 
-    def loss(params):
-        carry, log = f(params, models, q0, None, keys)
-        carry, log = jax.tree_util.tree_map(lambda x: x[:batch], (carry, log))  # real worlds
-        err = log.object_pos[:, -1] - log.object_pos[:, 0]
-        per = jnp.sum(err * err, axis=-1)
-        return jnp.mean(jnp.where(carry.diverged, 0.0, per))
+    def world_loss(params, model, key):
+        carry, log = eng.rollout(params, model, q0, None, key, n_logs=n)
+        err = log.object_pos[-1] - log.object_pos[0]
+        return jnp.where(carry.diverged, 0.0, jnp.sum(err * err)), carry.diverged
 
-    g = jax.jit(jax.value_and_grad(loss))
+    if per_world:
+        fw = parallel.map_worlds(jax.value_and_grad(world_loss, has_aux=True), mesh,
+                                 (None, axes, 0))
+
+        def loss(params):
+            (per, div), gw = fw(params, models, keys)
+            per, div, gw = jax.tree_util.tree_map(lambda x: x[:batch], (per, div, gw))
+            g = jax.tree_util.tree_map(lambda x: jnp.mean(x, axis=0), gw)
+            bad = sum(jnp.any(~jnp.isfinite(x.reshape(batch, -1)), axis=1).astype(jnp.int32)
+                      for x in jax.tree_util.tree_leaves(gw)) > 0
+            return jnp.mean(per), g, bad, div
+
+        g = jax.jit(loss)
+    else:
+        f = parallel.map_worlds(lambda p, m, k: world_loss(p, m, k)[0], mesh, (None, axes, 0))
+
+        def loss(params):
+            return jnp.mean(f(params, models, keys)[:batch])  # real worlds only
+
+        g = jax.jit(jax.value_and_grad(loss))
     dev = jax.devices()[0]
     stats0 = dev.memory_stats() or {}
     t0 = time.perf_counter()
@@ -241,7 +261,8 @@ def bench_grad(st, batch, seconds, repeats, devices=1):
         temp = int(ma.temp_size_in_bytes) if ma is not None else None
     except Exception:  # noqa: BLE001 - not every backend reports it
         temp = None
-    v, grads = comp(st.params)
+    out = comp(st.params)
+    v, grads = out[0], out[1]
     per_dev = -(-batch // mesh.size)
     jax.block_until_ready(grads)
     finite = bool(all(np.all(np.isfinite(np.asarray(x))) for x in jax.tree_util.tree_leaves(grads)))
@@ -249,12 +270,19 @@ def bench_grad(st, batch, seconds, repeats, devices=1):
     stats = dev.memory_stats() or {}
     peak = stats.get("peak_bytes_in_use")
     base = stats0.get("bytes_in_use", 0)
-    return {"batch": batch, "devices": mesh.size, "seconds": n * eng.ticks_per_log * eng.dt,
-            "compile_s": compile_s,
-            "grad_s": t, "finite": finite, "loss": float(v),
-            # device 0's figures (per device under SPMD) over the worlds one device holds
-            "peak_bytes_per_world": None if peak is None else (peak - base) / per_dev,
-            "temp_bytes_per_world": None if temp is None else temp / per_dev}
+    row = {"batch": batch, "devices": mesh.size, "seconds": n * eng.ticks_per_log * eng.dt,
+           "per_world": per_world, "matmul_precision": str(jax.config.jax_default_matmul_precision),
+           "compile_s": compile_s,
+           "grad_s": t, "finite": finite, "loss": float(v),
+           # device 0's figures (per device under SPMD) over the worlds one device holds
+           "peak_bytes_per_world": None if peak is None else (peak - base) / per_dev,
+           "temp_bytes_per_world": None if temp is None else temp / per_dev}
+    if per_world:
+        bad, div = np.asarray(out[2]), np.asarray(out[3])
+        row.update(nonfinite_worlds=int(bad.sum()), nonfinite_world_ids=np.flatnonzero(bad)[:16]
+                   .tolist(), nonfinite_and_diverged=int((bad & div).sum()),
+                   diverged_worlds=int(div.sum()))
+    return row
 
 
 def bench_iterations(config, iterations, batch, periods, repeats, agree_s):
@@ -317,6 +345,12 @@ def main(argv=None) -> dict:
     ap.add_argument("--workers", type=int, default=os.cpu_count() or 1)
     ap.add_argument("--worlds-per-worker", type=int, default=2)
     ap.add_argument("--x64", action="store_true")
+    ap.add_argument("--grad-per-world", action="store_true",
+                    help="per-world gradients: count the worlds whose gradient is not finite")
+    ap.add_argument("--matmul-precision", default=None,
+                    choices=["default", "high", "highest"],
+                    help="jax_default_matmul_precision (GPU float32 products use TF32 passes "
+                         "unless 'highest')")
     ap.add_argument("--quick", action="store_true", help="CPU smoke run: small everything")
     ap.add_argument("--skip", nargs="*", default=[],
                     choices=["mjx", "physics", "cpu", "grad", "iterations"])
@@ -339,6 +373,8 @@ def main(argv=None) -> dict:
 
     if a.x64:
         jax.config.update("jax_enable_x64", True)
+    if a.matmul_precision:
+        jax.config.update("jax_default_matmul_precision", a.matmul_precision)
     q = a.quick
     configs = a.config or (DEFAULT_CONFIGS[:1] if q else DEFAULT_CONFIGS)
     batches = a.batch or ([1, 4] if q else [1, 64, 1024, 4096, 16384, 65536])
@@ -354,7 +390,8 @@ def main(argv=None) -> dict:
            "device": str(jax.devices()[0]), "device_kind": jax.devices()[0].device_kind,
            "n_devices": len(jax.devices()), "devices_swept": devs,
            "jax": jax.__version__, "host": platform.node(), "cpu_count": os.cpu_count(),
-           "x64": bool(jax.config.jax_enable_x64), "worlds": {}}
+           "x64": bool(jax.config.jax_enable_x64),
+           "matmul_precision": str(jax.config.jax_default_matmul_precision), "worlds": {}}
     import mujoco
 
     res["mujoco"] = mujoco.__version__
@@ -388,10 +425,11 @@ def main(argv=None) -> dict:
                    ["single_thread_world_steps_per_s", "workers", "pool_world_steps_per_s"])
             save()
         if "grad" not in a.skip:
-            r["grad"] = [bench_grad(st, b, gsec, a.repeats, d) for d in devs for b in gbatch]
+            r["grad"] = [bench_grad(st, b, gsec, a.repeats, d, a.grad_per_world)
+                         for d in devs for b in gbatch]
             _table(f"{name}: gradient of a {gsec} s rollout", r["grad"],
                    ["devices", "batch", "compile_s", "grad_s", "finite", "peak_bytes_per_world",
-                    "temp_bytes_per_world"])
+                    "temp_bytes_per_world", "nonfinite_worlds", "diverged_worlds"])
             save()
         if "iterations" not in a.skip:
             r["iterations"] = bench_iterations(config, iters, max(batches), periods, a.repeats,

@@ -115,6 +115,8 @@ def _tune(args) -> int:
         tj = json.load(f)
     hist = tj["history"]
     tj.update({"device": str(jax.devices()[0]), "devices": mesh.size,
+               "x64": bool(jax.config.jax_enable_x64),
+               "matmul_precision": str(jax.config.jax_default_matmul_precision),
                "n_worlds": int(s["worlds"]),
                "duration_s": float(s["duration"]), "total_wall_time_s": wall,
                "finite_gradient_fraction": float(np.mean(
