@@ -43,6 +43,7 @@ for s in "${steps[@]}"; do
       JAX_DEFAULT_MATMUL_PRECISION=${TUNE_PRECISION:-highest} \
       timeout 120 python3 -m armhand_jax.cli validate configs/ch4_regrasp.yaml \
         --params "$OUT/$s/params.json" --worlds 8 --duration "${TUNE_DURATION:-0.2}" \
+        --engine "${VALIDATE_ENGINE:-mujoco}" \
         --out "$OUT/$s/validate" 2>&1 | quiet | tail -5 ;;
     compare_ch4)
       timeout "${T_CMP:-200}" python3 benchmarks/tuning.py configs/ch4_regrasp.yaml \

@@ -1,12 +1,14 @@
-"""The tune section of a config and the per-world loss."""
+"""The tune section of a config, the per-world loss and the batch loss with per-world
+gradients."""
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from armhand_jax.errors import ConfigError
 from armhand_jax.sim.rollout import Log
-from armhand_jax.tune.task import TUNE_DEFAULTS, per_world_loss, tune_settings
+from armhand_jax.tune.task import TUNE_DEFAULTS, per_world_loss, tune_settings, world_mean_loss
 
 
 def test_defaults_fill_an_absent_tune_section():
@@ -71,3 +73,58 @@ def test_joint_term_is_off_by_default_and_one_at_its_scale():
     loss, terms = per_world_loss(log, s["loss"])
     np.testing.assert_allclose(float(terms["joint"]), 1.0)
     np.testing.assert_allclose(float(loss), 9.0 + 0.25 + 1e-3 * 56 + 2.0)
+
+
+def _toy_mapped(data):
+    """``f -> run(sub, key, T)``: ``f`` vmapped over the toy 'worlds' ``data``."""
+    def mapped(f):
+        def run(sub, key, T):
+            keys = jax.random.split(key, data.shape[0])
+            return jax.vmap(f, in_axes=(None, 0, 0, None))(sub, data, keys, T)
+        return run
+    return mapped
+
+
+def _toy_world(sub, x, key, T):
+    # sqrt(a x): at x = 0 the value is finite and d/da = x / (2 sqrt(a x)) = 0/0 is not;
+    # x > 3.5 'diverges' (NaN loss), as a blown-up world would
+    diverged = x > 3.5
+    loss = jnp.where(diverged, jnp.nan, jnp.sqrt(sub["a"] * x) + 0.0 * T)
+    return loss, (diverged, {"x": x})
+
+
+def test_world_mean_loss_leaves_out_worlds_with_a_nonfinite_gradient():
+    a = 2.0
+    data = jnp.array([1.0, 3.0, 0.0, 4.0])  # world 2: NaN gradient; world 3: diverged
+    f = world_mean_loss(_toy_world, _toy_mapped(data))
+    key, T = jax.random.PRNGKey(0), jnp.asarray(0.0)
+    (v, aux), g = jax.value_and_grad(f, has_aux=True)({"a": jnp.asarray(a)}, key, T)
+    # value: mean over the worlds that did not diverge (0, 1, 2)
+    np.testing.assert_allclose(float(v), (np.sqrt(a) + np.sqrt(3 * a) + 0.0) / 3, rtol=1e-6)
+    assert float(aux["diverged"]) == 1 and float(aux["nonfinite_grad_worlds"]) == 1
+    np.testing.assert_allclose(float(aux["term_x"]), (1.0 + 3.0 + 0.0) / 3, rtol=1e-6)
+    # gradient: mean over worlds 0 and 1 of sqrt(x) / (2 sqrt(a)), finite
+    np.testing.assert_allclose(float(g["a"]), (1.0 + np.sqrt(3.0)) / (2 * np.sqrt(a)) / 2,
+                               rtol=1e-6)
+    # the gradient of the plain masked mean is not finite: world 2 poisons it
+    from armhand_jax.sim import masked_mean
+
+    def plain(sub):
+        losses, (div, _) = _toy_mapped(data)(_toy_world)(sub, key, T)
+        return masked_mean(losses, div)
+
+    assert not np.isfinite(float(jax.grad(plain)({"a": jnp.asarray(a)})["a"]))
+
+
+def test_world_mean_loss_gradient_is_the_gradient_of_the_mean_when_all_are_finite():
+    data = jnp.array([1.0, 3.0, 0.5, 2.0])
+    f = world_mean_loss(_toy_world, _toy_mapped(data))
+    key, T = jax.random.PRNGKey(0), jnp.asarray(0.0)
+    sub = {"a": jnp.asarray(1.5)}
+    (v, aux), g = jax.value_and_grad(f, has_aux=True)(sub, key, T)
+    ref_v, ref_g = jax.value_and_grad(lambda s: jnp.mean(jnp.sqrt(s["a"] * data)))(sub)
+    np.testing.assert_allclose(float(v), float(ref_v), rtol=1e-6)
+    np.testing.assert_allclose(float(g["a"]), float(ref_g["a"]), rtol=1e-6)
+    assert float(aux["nonfinite_grad_worlds"]) == 0 and float(aux["diverged"]) == 0
+    # without differentiation the primal path gives the same value
+    np.testing.assert_allclose(float(f(sub, key, T)[0]), float(ref_v), rtol=1e-6)

@@ -121,6 +121,11 @@ def _tune(args) -> int:
                "duration_s": float(s["duration"]), "total_wall_time_s": wall,
                "finite_gradient_fraction": float(np.mean(
                    [h["nonfinite_grad_entries"] == 0 for h in hist])) if hist else None,
+               # per world: the worlds whose own gradient was not finite (left out of that
+               # iteration's mean gradient; armhand_jax.tune.task.TuneTask.loss_fn)
+               "finite_world_gradient_fraction": 1.0 - float(np.sum(
+                   [h.get("nonfinite_grad_worlds", 0.0) for h in hist])) / (
+                   len(hist) * int(s["worlds"])) if hist else None,
                "time_per_iteration_s": float(np.median([h["wall_time_s"] for h in hist[1:]]))
                if len(hist) > 1 else None})
     with open(os.path.join(out, "tune.json"), "w") as f:

@@ -199,10 +199,12 @@ class TuneTask:
         over its devices (padded to a multiple of its size with copies of the last world and
         cut back, :func:`armhand_jax.parallel.map_worlds_padded`); the outputs, and a mean
         over them and its gradient, equal the one-device ones to rounding."""
-        from armhand_jax import parallel
+        one = self._one_world(duration)
+        return self._mapped(lambda p, m, k, _: one(p, m, k), n_worlds, seed, mesh,
+                            lambda run: (lambda params, key: run(params, key, None)))
 
+    def _one_world(self, duration=None):
         st = self.setup
-        models, axes = st.models(n_worlds, seed)
         q0 = jnp.asarray(st.world.qpos0)
         qv0 = jnp.asarray(st.world.qvel0)
         n = self.n_logs(duration)
@@ -215,22 +217,30 @@ class TuneTask:
             diverged = carry.diverged | jnp.any(log.diverged)
             return loss, diverged, terms, log
 
+        return one
+
+    def _mapped(self, one, n_worlds, seed, mesh, wrap):
+        """``one(arg, model, key, extra)`` of one world -> ``run(arg, key, extra)`` over the
+        ``n_worlds`` randomized worlds (split over ``mesh``, padded and cut back)."""
+        from armhand_jax import parallel
+
+        models, axes = self.setup.models(n_worlds, seed)
         if mesh is not None and mesh.size > 1:
             W = parallel.padded_size(n_worlds, mesh.size)
             (models,) = parallel.place(parallel.pad_worlds((models,), (axes,), mesh.size)
                                        if axes is not None else (models,), (axes,), mesh)
         else:
             W = n_worlds
-        fn = parallel.map_worlds(one, mesh, (None, axes, 0))
+        fn = parallel.map_worlds(one, mesh, (None, axes, 0, None))
 
-        def run(params, key):
+        def run(arg, key, extra):
             keys = jax.random.split(key, n_worlds)
             if W > n_worlds:  # copies of the last world's key (the models are padded alike)
                 keys = jnp.concatenate([keys, jnp.repeat(keys[-1:], W - n_worlds, 0)], 0)
-            out = fn(params, models, keys)
+            out = fn(arg, models, keys, extra)
             return jax.tree.map(lambda x: x[:n_worlds], out)
 
-        return run
+        return wrap(run)
 
     def schedule(self):
         """The annealing schedule of ``tune.temperature`` (None: no relaxation)."""
@@ -244,28 +254,84 @@ class TuneTask:
         ``mesh`` as for :meth:`rollout_fn` (the mean over worlds and its gradient are reduced
         across devices by XLA). With ``tune.temperature`` set the loss takes a third argument,
         the temperature, put into the controller's relaxed switches
-        (:func:`armhand_jax.planner.relax.with_temperature`)."""
-        from armhand_jax.sim import masked_mean
+        (:func:`armhand_jax.planner.relax.with_temperature`).
 
+        The value is the mean over the worlds that did not diverge. The gradient is taken per
+        world (``vmap`` of ``value_and_grad``: the same backward pass as the gradient of the
+        mean, reduced after it) and averaged over the worlds that did not diverge and whose
+        own gradient is finite; ``aux["nonfinite_grad_worlds"]`` counts the others, so one
+        world with a non-finite gradient costs one world of the batch, not the iteration.
+        Where every world's gradient is finite it is the gradient of the value."""
         s = self.settings
-        run = self.rollout_fn(int(s["worlds"]), int(s["seed"]), mesh=mesh)
+        n_worlds, seed = int(s["worlds"]), int(s["seed"])
         relaxed = s["temperature"] is not None
         if relaxed:
             from armhand_jax.planner.relax import with_temperature
 
             with_temperature(self.params_full, 0.0)  # refuses params without relaxable logic
+        one = self._one_world()
 
-        def loss(sub, key, temperature=None):
+        def world(sub, model, key, T):
             params = self.full_params(sub)
             if relaxed:
-                params = with_temperature(params, temperature)
-            losses, diverged, terms, _ = run(params, key)
-            aux = {"diverged": jnp.sum(diverged).astype(losses.dtype)}
-            for k, v in terms.items():
-                aux[f"term_{k}"] = masked_mean(v, diverged)
-            return masked_mean(losses, diverged), aux
+                params = with_temperature(params, T)
+            loss, diverged, terms, _ = one(params, model, key)
+            return loss, (diverged, terms)
+
+        mean_loss = world_mean_loss(
+            world, lambda f: self._mapped(f, n_worlds, seed, mesh, lambda run: run))
+
+        def loss(sub, key, temperature=None):
+            T = jnp.asarray(0.0 if temperature is None else temperature, jnp.result_type(float))
+            return mean_loss(sub, key, T)
 
         return loss
+
+
+def world_mean_loss(world, mapped):
+    """The batch loss of :meth:`TuneTask.loss_fn` with its per-world gradient.
+
+    Args:
+      world: ``(sub, model, key, T) -> (loss, (diverged, terms))`` for one world.
+      mapped: ``f -> run(sub, key, T)``, ``f`` mapped over the worlds (outputs batched).
+
+    Returns ``mean_loss(sub, key, T) -> (loss, aux)``: the mean of the per-world losses over
+    the worlds that did not diverge, with ``aux`` holding the counts ``diverged`` and
+    ``nonfinite_grad_worlds`` and the masked means ``term_*``. Under differentiation (a
+    ``custom_vjp``) each world's own gradient is taken (``vmap`` of ``value_and_grad``) and
+    the gradient is their mean over the worlds that did not diverge and whose gradient is
+    finite -- equal to the gradient of the value wherever all of them are finite.
+    """
+    from armhand_jax.sim import masked_mean
+
+    forward = mapped(world)
+    with_grad = mapped(jax.value_and_grad(world, has_aux=True))
+
+    def summary(losses, diverged, terms, bad):
+        aux = {"diverged": jnp.sum(diverged).astype(losses.dtype),
+               "nonfinite_grad_worlds": jnp.sum(bad & ~diverged).astype(losses.dtype)}
+        for k, v in terms.items():
+            aux[f"term_{k}"] = masked_mean(v, diverged)
+        return masked_mean(losses, diverged), aux
+
+    @jax.custom_vjp
+    def mean_loss(sub, key, T):
+        losses, (diverged, terms) = forward(sub, key, T)
+        return summary(losses, diverged, terms, jnp.zeros_like(diverged))
+
+    def fwd(sub, key, T):
+        (losses, (diverged, terms)), g = with_grad(sub, key, T)
+        bad = jnp.zeros_like(diverged)
+        for leaf in jax.tree.leaves(g):
+            bad = bad | ~jnp.all(jnp.isfinite(leaf.reshape(leaf.shape[0], -1)), axis=1)
+        g_mean = jax.tree.map(lambda x: masked_mean(x, diverged | bad), g)
+        return summary(losses, diverged, terms, bad), g_mean
+
+    def bwd(g_mean, ct):
+        return (jax.tree.map(lambda x: ct[0] * x, g_mean), None, None)
+
+    mean_loss.defvjp(fwd, bwd)
+    return mean_loss
 
 
 def build(cfg) -> TuneTask:
