@@ -1,4 +1,4 @@
-# Quick start: `make run` (main job, small CPU default) and `make test` (test suite).
+# Quick start: `make run` (main job: small chapter 4 tuning + MuJoCo validation on a CPU) and `make test` (test suite).
 PY ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
@@ -10,14 +10,19 @@ $(STAMP): pyproject.toml requirements-cpu.txt
 	$(BIN)/python -m pip install -q -c requirements-cpu.txt -e ".[dev]"
 	touch $(STAMP)
 
-.PHONY: install run test test-all lint
+.PHONY: install run demo test test-all lint
 install: $(STAMP)
 
 run: $(STAMP)
+	$(BIN)/python -m armhand_jax.quickstart --out runs/quickstart
+
+demo: $(STAMP)
 	$(BIN)/python -m armhand_jax.demo --out runs/demo
 
+# -n auto --dist loadfile: one worker per core, each test module (and its compiled fixtures)
+# kept on one worker; the suite is dominated by single-threaded XLA compilation.
 test: $(STAMP)
-	$(BIN)/python -m pytest -q -m "not slow and not gpu"
+	$(BIN)/python -m pytest -q -n auto --dist loadfile -m "not slow and not gpu"
 
 test-all: $(STAMP)
 	$(BIN)/python -m pytest -q
