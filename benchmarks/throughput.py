@@ -285,15 +285,19 @@ def bench_grad(st, batch, seconds, repeats, devices=1, per_world=False):
     return row
 
 
-def bench_iterations(config, iterations, batch, periods, repeats, agree_s):
-    """Solver-iterations sweep: MJX throughput and MJX-vs-MuJoCo agreement (noise off)."""
+def bench_iterations(config, iterations, batch, periods, repeats, agree_s, rows=None,
+                     on_row=None):
+    """Solver-iterations sweep: MJX throughput and MJX-vs-MuJoCo agreement (noise off).
+
+    Each iteration count's row is appended to ``rows`` and ``on_row()`` called after it, so a
+    sweep cut short by a time limit keeps the rows it finished."""
     import jax
     import numpy as np
 
     from armhand_jax.sim import world_keys
     from armhand_jax.sim.validate import compare, run_mujoco
 
-    rows = []
+    rows = [] if rows is None else rows
     for it in iterations:
         ov = [f"sim.iterations={it}"]
         st = _setup(config, ov)
@@ -313,6 +317,8 @@ def bench_iterations(config, iterations, batch, periods, repeats, agree_s):
                    normal_force_rel_dev=dev["normal_force_rel_max"],
                    mjx_diverged=bool(np.asarray(c.diverged)), mujoco_diverged=ref.diverged)
         rows.append(row)
+        if on_row is not None:
+            on_row()
     return rows
 
 
@@ -432,8 +438,9 @@ def main(argv=None) -> dict:
                     "temp_bytes_per_world", "nonfinite_worlds", "diverged_worlds"])
             save()
         if "iterations" not in a.skip:
-            r["iterations"] = bench_iterations(config, iters, max(batches), periods, a.repeats,
-                                               agree)
+            r["iterations"] = []
+            bench_iterations(config, iters, max(batches), periods, a.repeats, agree,
+                             rows=r["iterations"], on_row=save)
             _table(f"{name}: solver iterations (batch {max(batches)})", r["iterations"],
                    ["iterations", "world_steps_per_s", "object_pos_dev_m",
                     "normal_force_rel_dev", "mjx_diverged"])
