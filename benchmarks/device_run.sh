@@ -7,6 +7,9 @@
 set -u
 OUT=${OUT:-runs/device}
 mkdir -p "$OUT"
+# one compilation cache for the whole machine session: tune_ch4_x5 after tune_ch4 (the same
+# program, another start) and a resumed run skip the ~400 s compilation of the gradient
+export JAX_COMPILATION_CACHE_DIR=${JAX_CACHE:-/tmp/armhand_jax_cache}
 steps=("$@")
 [ ${#steps[@]} -eq 0 ] && steps=(planar tune_ch4 ch5 tune_ch4_x5 compare_ch4)
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader 2>/dev/null
@@ -33,16 +36,16 @@ for s in "${steps[@]}"; do
       timeout "${T_CH5:-110}" python3 benchmarks/throughput.py --config configs/ch5_arm_hand.yaml \
         --batch ${CH5_BATCH:-1 1024 8192} --periods 50 --repeats 2 --grad-batch 256 --skip iterations \
         --json "$OUT/throughput_ch5.json" 2>&1 | quiet | tail -30 ;;
-    tune_ch4|tune_ch4_x5)
+    tune_ch4|tune_ch4_x5)  # H200: compile ~395 s, then ~1.9 s per iteration (1024 x 0.1 s)
       scale=0.2; [ "$s" = tune_ch4_x5 ] && scale=5.0
       JAX_DEFAULT_MATMUL_PRECISION=${TUNE_PRECISION:-highest} \
-      timeout "${T_TUNE:-240}" python3 -m armhand_jax.cli tune configs/ch4_regrasp.yaml \
+      timeout "${T_TUNE:-540}" python3 -m armhand_jax.cli tune configs/ch4_regrasp.yaml \
         --worlds "${TUNE_WORLDS:-1024}" --iterations "${TUNE_ITERS:-50}" \
-        --duration "${TUNE_DURATION:-0.2}" --start-scale $scale --no-progress \
+        --duration "${TUNE_DURATION:-0.1}" --start-scale $scale --no-progress \
         --out "$OUT/$s" 2>&1 | quiet | tail -8
       JAX_DEFAULT_MATMUL_PRECISION=${TUNE_PRECISION:-highest} \
       timeout 120 python3 -m armhand_jax.cli validate configs/ch4_regrasp.yaml \
-        --params "$OUT/$s/params.json" --worlds 8 --duration "${TUNE_DURATION:-0.2}" \
+        --params "$OUT/$s/params.json" --worlds 8 --duration "${TUNE_DURATION:-0.1}" \
         --engine "${VALIDATE_ENGINE:-mujoco}" \
         --out "$OUT/$s/validate" 2>&1 | quiet | tail -5 ;;
     compare_ch4)
