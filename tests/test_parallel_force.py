@@ -14,6 +14,7 @@ from armhand_jax.control.parallel_force import (
     parallel_force_wrench,
     q_matrix,
     theorem1_conditions,
+    theorem1_penalty,
     theorem1_rho_scan,
 )
 from armhand_jax.errors import InputError
@@ -386,3 +387,52 @@ def _finger_B(m, d, cols):
     B = np.zeros((m.nv, m.nv))
     mujoco.mj_fullM(m, d, B)
     return B[np.ix_(cols, cols)]
+
+
+def test_theorem1_penalty_is_zero_inside_the_proven_set_and_positive_outside():
+    assert bool(theorem1_conditions(THESIS_12, BOUNDS).holds_corrected)
+    assert float(theorem1_penalty(THESIS_12, BOUNDS)) == 0.0
+    weak = THESIS_12._replace(K_P=10.0)  # rho K_P << k_I k: q22 < 0
+    assert not bool(theorem1_conditions(weak, BOUNDS).holds_corrected)
+    assert float(theorem1_penalty(weak, BOUNDS)) > 0.0
+    # inside, but closer to the boundary than delta (q22 / (rho K_P) = 0.077): penalised at
+    # delta = 0.1 though Theorem 1 holds, not at the default delta = 0.05
+    near = THESIS_12._replace(K_P=1300.0, K_D=5000.0)
+    assert bool(theorem1_conditions(near, BOUNDS).holds_corrected)
+    assert float(theorem1_penalty(near, BOUNDS, delta=0.1)) > 0.0
+    assert float(theorem1_penalty(near, BOUNDS)) == 0.0
+
+
+def test_descending_theorem1_penalty_brings_weak_gains_into_the_proven_set():
+    """Gradient descent on the penalty alone, in log-gain space, from gains that violate
+    q22 > 0 and (A.29), ends where Theorem 1's corrected conditions hold."""
+    weak = Theorem1Gains(K_P=10.0, K_D=5.0, k_F=1.25, k_I=10.0)
+    assert not bool(theorem1_conditions(weak, BOUNDS).holds_corrected)
+    pen = jax.jit(lambda lg: theorem1_penalty(
+        Theorem1Gains(K_P=jnp.exp(lg[0]), K_D=jnp.exp(lg[1]), k_F=1.25, k_I=10.0), BOUNDS))
+    grad = jax.jit(jax.grad(lambda lg: pen(lg)))
+    lg = jnp.log(jnp.array([10.0, 5.0]))
+    p0 = float(pen(lg))
+    for _ in range(3000):
+        g = grad(lg)
+        assert np.all(np.isfinite(np.asarray(g)))
+        lg = lg - 0.05 * g / (jnp.linalg.norm(g) + 1e-12)  # normalized steps
+        if float(pen(lg)) == 0.0:
+            break
+    tuned = Theorem1Gains(K_P=jnp.exp(lg[0]), K_D=jnp.exp(lg[1]), k_F=1.25, k_I=10.0)
+    assert float(pen(lg)) == 0.0 < p0
+    assert bool(theorem1_conditions(tuned, BOUNDS).holds_corrected)
+
+
+def test_theorem1_margins_and_penalty_have_finite_gradients_where_q22_is_zero():
+    kp0 = float(BOUNDS.k * 10.0 * (1 + BOUNDS.Phi * BOUNDS.k_n) / BOUNDS.rho)  # q22(K_P) = 0
+    g = THESIS_12._replace(K_P=kp0)
+    np.testing.assert_allclose(float(theorem1_conditions(g, BOUNDS).q22), 0.0, atol=1e-9)
+    for f in (lambda kp: theorem1_conditions(g._replace(K_P=kp), BOUNDS).a29_margin,
+              lambda kp: theorem1_penalty(g._replace(K_P=kp), BOUNDS)):
+        d = jax.grad(f)(kp0)
+        assert np.isfinite(float(d))
+    # the penalty is continuous across q22 = 0
+    pm = float(theorem1_penalty(g._replace(K_P=kp0 * (1 - 1e-6)), BOUNDS))
+    pp = float(theorem1_penalty(g._replace(K_P=kp0 * (1 + 1e-6)), BOUNDS))
+    assert abs(pm - pp) < 1e-3 * max(1.0, abs(pm))

@@ -6,7 +6,8 @@ Pure functions of plain arrays for one finger (``vmap`` over fingers and worlds)
 - :func:`parallel_force_wrench`: the operational-space command of (3.21) without gravity,
   ``u = K_P dx - K_D xdot + f_d n + k_F df_n n + k_I (int df_n) n``;
 - :func:`finger_torques`: ``tau = J^T u + g(q)`` (3.21)/(3.23);
-- :func:`theorem1_conditions`: whether tuned gains satisfy (A.20) and (A.29), with margins.
+- :func:`theorem1_conditions`: whether tuned gains satisfy (A.20) and (A.29), with margins;
+- :func:`theorem1_penalty`: a smooth penalty, zero inside the proven set, for a tuning loss.
 
 Conventions: the operational space has dimension d (6 in 3D, 3 for planar worlds); ``n`` is the
 (d,) unit vector ``[n_hat; 0]`` of (3.28) along which the finger pushes on the object, and the
@@ -137,10 +138,14 @@ def _lambda_min(K: Array) -> Array:
     return jnp.min(K)
 
 
-def theorem1_conditions(gains: Theorem1Gains, bounds: Theorem1Bounds) -> Theorem1Result:
+def theorem1_conditions(gains: Theorem1Gains, bounds: Theorem1Bounds,
+                        q22_floor=None) -> Theorem1Result:
     """Check Theorem 1's sufficient conditions (A.20) and (A.29)-(A.30) for given gains.
 
     All inputs may be traced: the margins are differentiable, so a tuner can penalise them.
+    ``q22_floor`` (None: off) evaluates phi of (A.30) with ``max(q22, q22_floor)``, which
+    makes ``a29_margin`` continuous where q22 crosses 0 (phi = q12^2 / q22 jumps from being
+    dropped to +inf there); used by :func:`theorem1_penalty`.
     """
     b = bounds
     if not isinstance(b.rho, jax.core.Tracer) and float(np.min(np.asarray(b.rho))) <= 0:
@@ -156,7 +161,11 @@ def theorem1_conditions(gains: Theorem1Gains, bounds: Theorem1Bounds) -> Theorem
     # (A.28)-(A.30)
     q12x2 = k * (1 + kF) + 2 * kI * k / rho * b.k_n * b.Phi
     q22 = rho * kP - kI * k * (1 + b.Phi * b.k_n)
-    phi = q12x2**2 / q22
+    # phi < 0 (q22 < 0) drops out of (A.29) through the max below; the double where keeps the
+    # value and the gradient finite at q22 = 0 as well
+    q22_phi = q22 if q22_floor is None else jnp.maximum(q22, q22_floor)
+    q22_pos = q22_phi > 0
+    phi = jnp.where(q22_pos, q12x2**2 / jnp.where(q22_pos, q22_phi, 1.0), 0.0)
     a29_margin = kD - (rho * b.lambda_M + rho * b.k_c * b.Phi + jnp.maximum(0.0, phi / 4))
     # corrected sufficient condition for P > 0
     p_margin = lhs20 - (rho**2 * b.lambda_M + kI * k / rho)
@@ -166,6 +175,28 @@ def theorem1_conditions(gains: Theorem1Gains, bounds: Theorem1Bounds) -> Theorem
         q22_positive=q22p, q22=q22, p_sufficient=ps, p_margin=p_margin,
         holds=a20 & a29 & q22p, holds_corrected=ps & a29 & q22p,
     )
+
+
+def theorem1_penalty(gains: Theorem1Gains, bounds: Theorem1Bounds, delta=0.05) -> Array:
+    """A penalty that keeps tuned gains inside the set where Theorem 1 is proven.
+
+    ``sum_i relu(delta - r_i)^2`` over the relative margins of the corrected conditions of
+    :class:`Theorem1Result` (``holds_corrected``): the P > 0 condition
+    ``r_1 = p_margin / (rho lambda_m(K_D) + lambda_m(K_P))``, (A.29)
+    ``r_2 = a29_margin / lambda_m(K_D)``, and Q's second diagonal entry (A.28)
+    ``r_3 = q22 / (rho lambda_m(K_P))``. It is zero where every condition holds with relative
+    margin ``delta``, positive and continuously differentiable elsewhere, and its gradient
+    points into the set, so adding ``weight * theorem1_penalty`` to a tuning loss keeps the
+    gains where the proof applies. (A.29) is evaluated with q22 floored at
+    ``delta rho lambda_m(K_P)``, so the penalty is continuous where q22 crosses 0. Inputs may
+    be traced. Scalar, dimensionless.
+    """
+    kP = _lambda_min(gains.K_P)
+    kD = _lambda_min(gains.K_D)
+    rho = jnp.asarray(bounds.rho, float)
+    r = theorem1_conditions(gains, bounds, q22_floor=delta * rho * kP)
+    rel = jnp.stack([r.p_margin / (rho * kD + kP), r.a29_margin / kD, r.q22 / (rho * kP)])
+    return jnp.sum(jnp.square(jnp.maximum(delta - rel, 0.0)))
 
 
 def lyapunov_matrix(M: Array, K_P: Array, K_D: Array, k_I, k, rho, n: Array) -> Array:
