@@ -3,6 +3,9 @@ on 2 cores, is ``make run``)."""
 
 import json
 
+import numpy as np
+import pytest
+
 from armhand_jax.quickstart import write_report
 
 
@@ -28,3 +31,21 @@ def test_report_states_the_loss_history_and_whether_the_tuned_gains_beat_the_sta
     assert "loss 4718 -> 56.5" in text and "non-finite gradient: 1" in text
     assert "| mujoco / initial | 4980 |" in text and "| mujoco / tuned | 532.3 |" in text
     assert "mujoco: the tuned gains beat the start." in text
+
+
+@pytest.mark.slow  # the README's main job, shortened to 2 iterations: ~8 min on 2 cores
+def test_quickstart_runs_end_to_end_and_writes_its_report(tmp_path):
+    from armhand_jax.quickstart import main
+
+    out = tmp_path / "qs"
+    assert main(["--out", str(out), "--no-progress", "--set", "tune.iterations=2"]) == 0
+    tj = json.load(open(out / "tune" / "tune.json"))
+    assert len(tj["history"]) == 2
+    assert all(np.isfinite(h["loss"]) and h["nonfinite_grad_entries"] == 0
+               for h in tj["history"])
+    vj = json.load(open(out / "validate" / "validate.json"))
+    assert set(vj["engines"]) == {"mujoco"}
+    for label in ("initial", "tuned"):
+        assert vj["engines"]["mujoco"][label]["n_diverged"] == 0
+    assert "| mujoco / tuned |" in (out / "report.md").read_text()
+    assert (out / "tune" / "loss.png").exists() and (out / "validate" / "validate.png").exists()
