@@ -15,6 +15,7 @@ from armhand_jax.control.parallel_force import (
     q_matrix,
     theorem1_conditions,
     theorem1_penalty,
+    theorem1_penalty_over_rho,
     theorem1_rho_scan,
 )
 from armhand_jax.errors import InputError
@@ -436,3 +437,18 @@ def test_theorem1_margins_and_penalty_have_finite_gradients_where_q22_is_zero():
     pm = float(theorem1_penalty(g._replace(K_P=kp0 * (1 - 1e-6)), BOUNDS))
     pp = float(theorem1_penalty(g._replace(K_P=kp0 * (1 + 1e-6)), BOUNDS))
     assert abs(pm - pp) < 1e-3 * max(1.0, abs(pm))
+
+
+def test_theorem1_penalty_over_rho_is_zero_when_some_candidate_rho_works():
+    g12 = THESIS_12._replace(k_F=12.5)  # fails at rho = 1, holds at rho = 10 (test above)
+    assert float(theorem1_penalty(g12, BOUNDS._replace(rho=1.0))) > 0.0
+    rhos = jnp.array([1.0, 10.0])
+    assert float(theorem1_penalty_over_rho(g12, BOUNDS, rhos)) == 0.0
+    assert float(theorem1_penalty_over_rho(g12, BOUNDS, rhos[:1])) == float(
+        theorem1_penalty(g12, BOUNDS._replace(rho=1.0)))
+    weak = THESIS_12._replace(K_P=10.0)
+    d = jax.grad(lambda kp: theorem1_penalty_over_rho(weak._replace(K_P=kp), BOUNDS,
+                                                      jnp.logspace(-1, 2, 13)))(10.0)
+    assert np.isfinite(float(d)) and float(d) < 0  # raising K_P reduces the penalty
+    with pytest.raises(InputError, match="rhos"):
+        theorem1_penalty_over_rho(weak, BOUNDS, jnp.array([-1.0]))

@@ -7,7 +7,8 @@ Pure functions of plain arrays for one finger (``vmap`` over fingers and worlds)
   ``u = K_P dx - K_D xdot + f_d n + k_F df_n n + k_I (int df_n) n``;
 - :func:`finger_torques`: ``tau = J^T u + g(q)`` (3.21)/(3.23);
 - :func:`theorem1_conditions`: whether tuned gains satisfy (A.20) and (A.29), with margins;
-- :func:`theorem1_penalty`: a smooth penalty, zero inside the proven set, for a tuning loss.
+- :func:`theorem1_penalty`: a smooth penalty, zero inside the proven set, for a tuning loss;
+  :func:`theorem1_penalty_over_rho` with the proof's free constant rho chosen from candidates.
 
 Conventions: the operational space has dimension d (6 in 3D, 3 for planar worlds); ``n`` is the
 (d,) unit vector ``[n_hat; 0]`` of (3.28) along which the finger pushes on the object, and the
@@ -197,6 +198,20 @@ def theorem1_penalty(gains: Theorem1Gains, bounds: Theorem1Bounds, delta=0.05) -
     r = theorem1_conditions(gains, bounds, q22_floor=delta * rho * kP)
     rel = jnp.stack([r.p_margin / (rho * kD + kP), r.a29_margin / kD, r.q22 / (rho * kP)])
     return jnp.sum(jnp.square(jnp.maximum(delta - rel, 0.0)))
+
+
+def theorem1_penalty_over_rho(gains: Theorem1Gains, bounds: Theorem1Bounds, rhos,
+                              delta=0.05) -> Array:
+    """:func:`theorem1_penalty` minimised over candidate values ``rhos`` (R,) of the free
+    constant rho of (A.18)-(A.19) (``bounds.rho`` is ignored): Theorem 1 holds for gains if
+    some rho satisfies its conditions, so the penalty is zero when some candidate does with
+    margin ``delta``. The gradient is that of the best candidate (a min is differentiable
+    almost everywhere)."""
+    rhos = jnp.asarray(rhos, dtype=float)
+    if rhos.ndim != 1 or not bool(jnp.all(rhos > 0)):
+        raise InputError("rhos must be a 1-D array of positive candidate values")
+    return jnp.min(jax.vmap(lambda r: theorem1_penalty(gains, bounds._replace(rho=r),
+                                                       delta))(rhos))
 
 
 def lyapunov_matrix(M: Array, K_P: Array, K_D: Array, k_I, k, rho, n: Array) -> Array:
