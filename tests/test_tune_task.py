@@ -128,3 +128,35 @@ def test_world_mean_loss_gradient_is_the_gradient_of_the_mean_when_all_are_finit
     assert float(aux["nonfinite_grad_worlds"]) == 0 and float(aux["diverged"]) == 0
     # without differentiation the primal path gives the same value
     np.testing.assert_allclose(float(f(sub, key, T)[0]), float(ref_v), rtol=1e-6)
+
+
+def test_nested_controller_params_are_named_by_dotted_paths_and_replaced_in_place():
+    from typing import NamedTuple
+
+    from armhand_jax.tune.task import _fields, _get_field, _is_inexact, _replace
+
+    class Gains(NamedTuple):
+        K_P: jax.Array
+        k_I: jax.Array
+
+    class Params(NamedTuple):
+        gains: Gains
+        f_d: jax.Array
+        planner: dict
+
+    p = Params(gains=Gains(K_P=jnp.ones(3), k_I=jnp.asarray(2.0)), f_d=jnp.zeros(2),
+               planner={"K_o": jnp.asarray(450.0), "n_tasks": 3, "mode": None})
+    assert _fields(p) == ("gains.K_P", "gains.k_I", "f_d", "planner.K_o", "planner.n_tasks",
+                          "planner.mode")
+    assert [f for f in _fields(p) if _is_inexact(_get_field(p, f))] == [
+        "gains.K_P", "gains.k_I", "f_d", "planner.K_o"]
+    q = _replace(p, {"gains.k_I": jnp.asarray(5.0), "planner.K_o": jnp.asarray(1.0),
+                     "f_d": jnp.ones(2)})
+    assert isinstance(q, Params) and isinstance(q.gains, Gains)
+    assert float(q.gains.k_I) == 5.0 and float(q.planner["K_o"]) == 1.0
+    np.testing.assert_array_equal(q.gains.K_P, p.gains.K_P)  # untouched fields kept
+    assert q.planner["n_tasks"] == 3 and q.planner["mode"] is None
+    np.testing.assert_array_equal(q.f_d, np.ones(2))
+    # a gradient flows through the replacement into the nested field
+    g = jax.grad(lambda v: jnp.sum(_replace(p, {"gains.K_P": v}).gains.K_P ** 2))(jnp.ones(3))
+    np.testing.assert_allclose(g, 2 * np.ones(3))

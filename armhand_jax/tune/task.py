@@ -3,7 +3,8 @@
 The ``tune`` section of a config (all keys optional; defaults in :data:`TUNE_DEFAULTS`)::
 
     tune:
-      params: [K_d, K_pf, k_fc, k_fnabla, K_v, K_p, K_o]   # controller params to tune
+      params: [K_d, K_pf, k_fc, k_fnabla, K_v, K_p, K_o]   # controller params to tune (nested
+                              # fields as dotted paths: [gains.K_P, gains.K_D] for parallel_force)
       start_scale: 1.0        # detune the start: every tuned gain times this factor
       worlds: 8               # randomized training worlds (plant randomization of `randomize`)
       duration: 0.5           # s of closed loop per rollout
@@ -116,24 +117,55 @@ def tune_settings(cfg) -> dict:
     return out
 
 
-def _fields(params) -> tuple[str, ...]:
-    if hasattr(params, "_fields"):
-        return tuple(params._fields)
-    if isinstance(params, Mapping):
-        return tuple(params)
-    raise ConfigError("tuning needs controller params that are a NamedTuple or a dict")
+def _is_struct(v) -> bool:
+    return hasattr(v, "_fields") or isinstance(v, Mapping)
 
 
-def _get_field(params, name):
-    return getattr(params, name) if hasattr(params, "_fields") else params[name]
+def _fields(params, prefix: str = "") -> tuple[str, ...]:
+    """The tunable fields of controller params, nested ones as dotted paths
+    (``ParallelForceParams.gains.K_P`` -> ``"gains.K_P"``)."""
+    if not _is_struct(params):
+        raise ConfigError("tuning needs controller params that are a NamedTuple or a dict")
+    names = params._fields if hasattr(params, "_fields") else tuple(params)
+    out: list[str] = []
+    for n in names:
+        v = getattr(params, n) if hasattr(params, "_fields") else params[n]
+        out.extend(_fields(v, f"{prefix}{n}.") if _is_struct(v) else [f"{prefix}{n}"])
+    return tuple(out)
+
+
+def _get_field(params, name: str):
+    for part in name.split("."):
+        params = getattr(params, part) if hasattr(params, "_fields") else params[part]
+    return params
 
 
 def _replace(params, sub: Mapping):
+    """``params`` with the (dotted) fields of ``sub`` replaced."""
+    top: dict = {}
+    for k, v in sub.items():
+        head, _, rest = k.partition(".")
+        top.setdefault(head, {})
+        if rest:
+            top[head][rest] = v
+        else:
+            top[head] = v
+    new = {}
+    for head, v in top.items():
+        cur = getattr(params, head) if hasattr(params, "_fields") else params[head]
+        new[head] = _replace(cur, v) if isinstance(v, dict) and _is_struct(cur) else v
     if hasattr(params, "_replace"):
-        return params._replace(**sub)
+        return params._replace(**new)
     out = dict(params)
-    out.update(sub)
+    out.update(new)
     return out
+
+
+def _is_inexact(v) -> bool:
+    try:
+        return bool(jnp.issubdtype(jnp.asarray(v).dtype, jnp.inexact))
+    except (TypeError, ValueError):
+        return False
 
 
 def per_world_loss(log, loss_cfg: Mapping) -> tuple[jax.Array, dict]:
@@ -346,8 +378,7 @@ def build(cfg) -> TuneTask:
     fields = _fields(params)
     names = settings["params"]
     if names is None:
-        names = [f for f in fields if jnp.issubdtype(jnp.asarray(_get_field(params, f)).dtype,
-                                                      jnp.inexact)]
+        names = [f for f in fields if _is_inexact(_get_field(params, f))]
     for n in names:
         if n not in fields:
             opts = ", ".join(repr(o) for o in closest_first(str(n), fields))
