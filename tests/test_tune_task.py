@@ -160,3 +160,52 @@ def test_nested_controller_params_are_named_by_dotted_paths_and_replaced_in_plac
     # a gradient flows through the replacement into the nested field
     g = jax.grad(lambda v: jnp.sum(_replace(p, {"gains.K_P": v}).gains.K_P ** 2))(jnp.ones(3))
     np.testing.assert_allclose(g, 2 * np.ones(3))
+
+
+def test_theorem1_term_is_zero_for_gains_inside_the_set_and_pulls_weak_gains_in():
+    from armhand_jax.control.parallel_force import ParallelForceGains
+    from armhand_jax.tune.task import THEOREM1_DEFAULTS, theorem1_term
+
+    bounds = [{"lambda_m": 0.01, "lambda_M": 0.05, "k_c": 0.1}] * 2
+    rows = [(0, 2, 4), (0, 2)]
+    s = {**THEOREM1_DEFAULTS, "weight": 2.0}
+    pen = theorem1_term(s, bounds, rows, 1000.0)
+
+    def gains(kp, kd, kf=(1.25, 1.25), ki=(10.0, 10.0)):
+        lg = lambda v, n: jnp.log(jnp.broadcast_to(jnp.asarray(v, float), (n,)))  # noqa: E731
+        return ParallelForceGains(K_P=lg(kp, 6), K_D=lg(kd, 6), k_F=lg(kf, 2), k_I=lg(ki, 2),
+                                  arm_kp=lg(1.0, 2), arm_kd=lg(1.0, 2))
+
+    assert float(pen(gains(2e5, 150.0))) == 0.0  # the thesis's finger 3-4 gains (3.2.4)
+    weak = gains(10.0, 150.0)
+    p = float(pen(weak))
+    assert p > 0.0
+    np.testing.assert_allclose(float(theorem1_term({**s, "weight": 1.0}, bounds, rows,
+                                                   1000.0)(weak)), p / 2, rtol=1e-12)
+    g = jax.grad(pen)(weak)
+    assert all(np.all(np.isfinite(np.asarray(x))) for x in g)
+    assert float(jnp.sum(g.K_P)) < 0  # raising K_P lowers the penalty
+
+
+@pytest.mark.parametrize(
+    "t1, match",
+    [
+        ({"wieght": 1.0}, r"tune.theorem1.wieght: unknown key; valid keys: 'weight'"),
+        ({"Phi": 0.0}, r"tune.theorem1.Phi: expected a positive number"),
+        ({"rhos": [1.0, -2.0]}, r"tune.theorem1.rhos: expected a list of positive"),
+        (3.0, r"tune.theorem1: expected a mapping"),
+    ],
+)
+def test_malformed_theorem1_sections_name_the_key(t1, match):
+    with pytest.raises(ConfigError, match=match):
+        tune_settings({"tune": {"theorem1": t1}})
+
+
+def test_force_term_reads_force_error_and_finger_pose_term_is_one_at_its_scale():
+    log = _log()
+    info = {k: v for k, v in log.info.items() if k != "normal_force_error"}
+    info.update(force_error=0.1 * jnp.ones((5, 4)), finger_pose_error=1e-3 * jnp.ones((5, 4, 1)))
+    _, terms = per_world_loss(log._replace(info=info), tune_settings({})["loss"])
+    np.testing.assert_allclose(float(terms["force"]), 1.0)
+    np.testing.assert_allclose(float(terms["finger_pose"]), 1.0)
+    assert tune_settings({"tune": {"theorem1": {"Phi": 0.02}}})["theorem1"]["Phi"] == 0.02

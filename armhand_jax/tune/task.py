@@ -23,10 +23,15 @@ The ``tune`` section of a config (all keys optional; defaults in :data:`TUNE_DEF
         grasp_cost: {weight: 1.0}                 # U(final) / U(initial), (4.8)
         effort: {weight: 1.0e-3, scale: 1.0}      # mean |tau|^2 / scale^2          (N m)
         joint: {weight: 0.0, scale: 1.0e-2}       # mean |q_ref - q|^2 / scale^2    (rad)
+        finger_pose: {weight: 1.0, scale: 1.0e-3} # mean |dx_j|^2 / scale^2 (parallel_force)
+      theorem1: null          # parallel_force: {weight: 1.0, Phi: 0.01, k_n: 0.0, delta: 0.05,
+                              # rhos: null} adds weight * sum over fingers of Theorem 1's
+                              # penalty (armhand_jax.control.parallel_force), a params-only term
 
 The terms are read from the controller's ``info`` in the rollout log
-(``object_position_error``, ``object_orientation_error``, ``normal_force_error``,
-``grasp_cost``, and ``joint_error`` of the joint-space controllers) and the log's ``tau``; a
+(``object_position_error``, ``object_orientation_error``, ``normal_force_error`` (or
+``force_error``), ``grasp_cost``, ``joint_error`` of the joint-space controllers and
+``finger_pose_error`` of ``parallel_force``) and the log's ``tau``; a
 term whose info is absent is skipped, and a weight of 0 switches a term off. The loss of a
 batch is the mean over the worlds that did not diverge (double-``where``), so a diverged world
 reaches neither the loss nor its gradient; the number of diverged worlds is reported.
@@ -51,7 +56,8 @@ import numpy as np
 from armhand_jax.config import _plain
 from armhand_jax.errors import ConfigError, closest_first
 
-LOSS_TERMS = ("position", "orientation", "force", "grasp_cost", "effort", "joint")
+LOSS_TERMS = ("position", "orientation", "force", "grasp_cost", "effort", "joint",
+              "finger_pose")
 
 TUNE_DEFAULTS: dict = {
     "params": None,
@@ -72,8 +78,12 @@ TUNE_DEFAULTS: dict = {
         "grasp_cost": {"weight": 1.0},
         "effort": {"weight": 1e-3, "scale": 1.0},
         "joint": {"weight": 0.0, "scale": 1e-2},
+        "finger_pose": {"weight": 1.0, "scale": 1e-3},
     },
+    "theorem1": None,         # {weight, Phi, k_n, delta, rhos}: parallel_force only
 }
+
+THEOREM1_DEFAULTS: dict = {"weight": 1.0, "Phi": 0.01, "k_n": 0.0, "delta": 0.05, "rhos": None}
 
 
 def tune_settings(cfg) -> dict:
@@ -104,6 +114,28 @@ def tune_settings(cfg) -> dict:
                                           f"{'positive' if kk == 'scale' else 'non-negative'} "
                                           f"number, got {vv!r}")
                 out["loss"][term].update({kk: float(vv) for kk, vv in spec.items()})
+        elif k == "theorem1" and v is not None:
+            if not isinstance(v, Mapping):
+                raise ConfigError(f"tune.theorem1: expected a mapping of "
+                                  f"{sorted(THEOREM1_DEFAULTS)} or null, got {v!r}")
+            t1 = dict(THEOREM1_DEFAULTS)
+            for kk, vv in v.items():
+                if kk not in THEOREM1_DEFAULTS:
+                    opts = ", ".join(repr(o) for o in closest_first(str(kk), THEOREM1_DEFAULTS))
+                    raise ConfigError(f"tune.theorem1.{kk}: unknown key; valid keys: {opts}")
+                if kk == "rhos":
+                    if vv is not None and (not isinstance(vv, list | tuple) or not vv or any(
+                            isinstance(x, bool) or not isinstance(x, int | float) or x <= 0
+                            for x in vv)):
+                        raise ConfigError(f"tune.theorem1.rhos: expected a list of positive "
+                                          f"numbers or null, got {vv!r}")
+                elif isinstance(vv, bool) or not isinstance(vv, int | float) or vv < 0 or (
+                        kk == "Phi" and vv == 0):
+                    raise ConfigError(f"tune.theorem1.{kk}: expected a "
+                                      f"{'positive' if kk == 'Phi' else 'non-negative'} number, "
+                                      f"got {vv!r}")
+                t1[kk] = vv
+            out[k] = t1
         else:
             out[k] = v
     for k in ("worlds", "iterations", "checkpoint_every", "validate_worlds"):
@@ -185,8 +217,9 @@ def per_world_loss(log, loss_cfg: Mapping) -> tuple[jax.Array, dict]:
     if w("orientation") and "object_orientation_error" in info:
         e = info["object_orientation_error"]
         terms["orientation"] = jnp.mean(e * e) / lc["orientation"]["scale"] ** 2
-    if w("force") and "normal_force_error" in info:
-        e = info["normal_force_error"]
+    force_key = next((k for k in ("normal_force_error", "force_error") if k in info), None)
+    if w("force") and force_key is not None:
+        e = info[force_key]
         terms["force"] = jnp.mean(e * e) / lc["force"]["scale"] ** 2
     if w("grasp_cost") and "grasp_cost" in info:
         U = info["grasp_cost"]
@@ -194,6 +227,10 @@ def per_world_loss(log, loss_cfg: Mapping) -> tuple[jax.Array, dict]:
     if w("joint") and "joint_error" in info:
         e = info["joint_error"]
         terms["joint"] = jnp.mean(jnp.sum(e * e, axis=-1)) / lc["joint"]["scale"] ** 2
+    if w("finger_pose") and "finger_pose_error" in info:
+        e = info["finger_pose_error"]
+        terms["finger_pose"] = jnp.mean(jnp.sum(e * e, axis=-1)) / lc["finger_pose"][
+            "scale"] ** 2
     if w("effort"):
         terms["effort"] = jnp.mean(jnp.sum(log.tau * log.tau, axis=-1)) / lc["effort"][
             "scale"] ** 2
@@ -210,6 +247,7 @@ class TuneTask:
     names: tuple[str, ...]     # tuned fields of the controller params
     params_full: Any           # the controller's default params (untuned fields come from here)
     start: dict                # tuned fields at the start (start_scale applied)
+    penalty: Any = None        # params-only loss term (tune.theorem1), gains -> scalar
 
     @property
     def engine(self):
@@ -313,9 +351,15 @@ class TuneTask:
         mean_loss = world_mean_loss(
             world, lambda f: self._mapped(f, n_worlds, seed, mesh, lambda run: run))
 
+        pen = self.penalty
+
         def loss(sub, key, temperature=None):
             T = jnp.asarray(0.0 if temperature is None else temperature, jnp.result_type(float))
-            return mean_loss(sub, key, T)
+            value, aux = mean_loss(sub, key, T)
+            if pen is not None:  # a function of the gains alone, added outside the worlds
+                p = pen(self.full_params(sub).gains).astype(value.dtype)
+                value, aux = value + p, {**aux, "term_theorem1": p}
+            return value, aux
 
         return loss
 
@@ -366,6 +410,59 @@ def world_mean_loss(world, mapped):
     return mean_loss
 
 
+def theorem1_term(settings: Mapping, finger_bounds, finger_rows, k: float):
+    """``gains -> weight * sum_j theorem1_penalty_over_rho(gains_j)`` for ``parallel_force``.
+
+    ``gains``: :class:`~armhand_jax.control.parallel_force.ParallelForceGains` of raw (log)
+    values; finger j uses the rows ``finger_rows[j]`` of K_P, K_D, its k_F, k_I, and the model
+    bounds ``finger_bounds[j]`` (``{"lambda_m", "lambda_M", "k_c"}``, from
+    :func:`~armhand_jax.control.parallel_force.operational_space_bounds`) with ``k_n``,
+    ``Phi`` of ``settings`` and pad stiffness ``k``; rho is chosen from ``settings["rhos"]``
+    (default 141 values from 1e-3 to 1e4)."""
+    from armhand_jax.control.parallel_force import (
+        Theorem1Bounds,
+        Theorem1Gains,
+        theorem1_penalty_over_rho,
+    )
+
+    rhos = jnp.asarray(np.logspace(-3, 4, 141) if settings["rhos"] is None
+                       else settings["rhos"], float)
+    bounds = [Theorem1Bounds(lambda_m=float(b["lambda_m"]), lambda_M=float(b["lambda_M"]),
+                             k_c=float(b["k_c"]), k_n=float(settings["k_n"]),
+                             Phi=float(settings["Phi"]), rho=1.0, k=float(k))
+              for b in finger_bounds]
+    rows = [np.asarray(r, int) for r in finger_rows]
+
+    def penalty(gains):
+        K_P, K_D = jnp.exp(gains.K_P), jnp.exp(gains.K_D)
+        k_F, k_I = jnp.exp(gains.k_F), jnp.exp(gains.k_I)
+        total = 0.0
+        for j, (b, r) in enumerate(zip(bounds, rows, strict=True)):
+            g = Theorem1Gains(K_P=K_P[r], K_D=K_D[r], k_F=k_F[j], k_I=k_I[j])
+            total = total + theorem1_penalty_over_rho(g, b, rhos, float(settings["delta"]))
+        return float(settings["weight"]) * total
+
+    return penalty
+
+
+def _theorem1_for(st, settings):
+    """:func:`theorem1_term` for a built parallel_force setup, the model bounds taken at the
+    world's initial configuration."""
+    from armhand_jax.cases.ch3 import PLANAR_ROWS
+    from armhand_jax.control.parallel_force import operational_space_bounds
+
+    if st.controller.name != "parallel_force":
+        raise ConfigError(f"tune.theorem1: Theorem 1 is about the parallel force/pose law "
+                          f"(controller parallel_force); this config's is "
+                          f"{st.controller.name!r}")
+    system = st.world.system
+    q0 = np.asarray(system.q_from_qpos(np.asarray(st.world.qpos0)))
+    rows = [PLANAR_ROWS.get(len(f.q_index), tuple(range(min(len(f.q_index), 6))))
+            for f in system.fingers]
+    bounds = [operational_space_bounds(system, q0[None], j, r) for j, r in enumerate(rows)]
+    return theorem1_term(settings, bounds, rows, float(st.world.meta["pad"]["stiffness"]))
+
+
 def build(cfg) -> TuneTask:
     """The tuning problem of a loaded config (controller, worlds and loss from its sections)."""
     from armhand_jax.sim.setup import from_config
@@ -386,8 +483,9 @@ def build(cfg) -> TuneTask:
                               f"{st.controller.name!r}; valid: {opts}")
     shift = math.log(float(settings["start_scale"]))
     start = {n: jnp.asarray(_get_field(params, n)) + shift for n in names}
+    penalty = None if settings["theorem1"] is None else _theorem1_for(st, settings["theorem1"])
     return TuneTask(setup=st, settings=settings, names=tuple(names), params_full=params,
-                    start=start)
+                    start=start, penalty=penalty)
 
 
 def params_to_json(sub: Mapping) -> dict:
