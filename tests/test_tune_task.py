@@ -209,3 +209,16 @@ def test_force_term_reads_force_error_and_finger_pose_term_is_one_at_its_scale()
     np.testing.assert_allclose(float(terms["force"]), 1.0)
     np.testing.assert_allclose(float(terms["finger_pose"]), 1.0)
     assert tune_settings({"tune": {"theorem1": {"Phi": 0.02}}})["theorem1"]["Phi"] == 0.02
+
+
+def test_theorem1_term_traces_under_jit():
+    from armhand_jax.control.parallel_force import ParallelForceGains
+    from armhand_jax.tune.task import THEOREM1_DEFAULTS, theorem1_term
+
+    pen = theorem1_term(THEOREM1_DEFAULTS, [{"lambda_m": 0.01, "lambda_M": 0.05, "k_c": 0.1}],
+                        [(0, 2)], 1000.0)
+    g = ParallelForceGains(K_P=jnp.log(jnp.full(6, 10.0)), K_D=jnp.log(jnp.full(6, 150.0)),
+                           k_F=jnp.log(jnp.full(1, 1.25)), k_I=jnp.log(jnp.full(1, 10.0)),
+                           arm_kp=jnp.zeros(1), arm_kd=jnp.zeros(1))
+    np.testing.assert_allclose(float(jax.jit(pen)(g)), float(pen(g)), rtol=1e-6)
+    assert float(pen(g)) > 0

@@ -207,9 +207,11 @@ def theorem1_penalty_over_rho(gains: Theorem1Gains, bounds: Theorem1Bounds, rhos
     some rho satisfies its conditions, so the penalty is zero when some candidate does with
     margin ``delta``. The gradient is that of the best candidate (a min is differentiable
     almost everywhere)."""
+    if not isinstance(rhos, jax.core.Tracer):  # checked where concrete (a jit may trace it)
+        r = np.asarray(rhos, dtype=float)
+        if r.ndim != 1 or not bool(np.all(r > 0)):
+            raise InputError("rhos must be a 1-D array of positive candidate values")
     rhos = jnp.asarray(rhos, dtype=float)
-    if rhos.ndim != 1 or not bool(jnp.all(rhos > 0)):
-        raise InputError("rhos must be a 1-D array of positive candidate values")
     return jnp.min(jax.vmap(lambda r: theorem1_penalty(gains, bounds._replace(rho=r),
                                                        delta))(rhos))
 

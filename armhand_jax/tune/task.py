@@ -425,8 +425,8 @@ def theorem1_term(settings: Mapping, finger_bounds, finger_rows, k: float):
         theorem1_penalty_over_rho,
     )
 
-    rhos = jnp.asarray(np.logspace(-3, 4, 141) if settings["rhos"] is None
-                       else settings["rhos"], float)
+    rhos = np.asarray(np.logspace(-3, 4, 141) if settings["rhos"] is None
+                      else settings["rhos"], float)
     bounds = [Theorem1Bounds(lambda_m=float(b["lambda_m"]), lambda_M=float(b["lambda_M"]),
                              k_c=float(b["k_c"]), k_n=float(settings["k_n"]),
                              Phi=float(settings["Phi"]), rho=1.0, k=float(k))
