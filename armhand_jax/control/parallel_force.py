@@ -200,6 +200,16 @@ def theorem1_penalty(gains: Theorem1Gains, bounds: Theorem1Bounds, delta=0.05) -
     return jnp.sum(jnp.square(jnp.maximum(delta - rel, 0.0)))
 
 
+def _candidate_rhos(rhos) -> Array:
+    """Candidate values of rho as a (R,) array, checked positive where concrete (a jit may
+    trace them)."""
+    if not isinstance(rhos, jax.core.Tracer):
+        r = np.asarray(rhos, dtype=float)
+        if r.ndim != 1 or not bool(np.all(r > 0)):
+            raise InputError("rhos must be a 1-D array of positive candidate values")
+    return jnp.asarray(rhos, dtype=float)
+
+
 def theorem1_penalty_over_rho(gains: Theorem1Gains, bounds: Theorem1Bounds, rhos,
                               delta=0.05) -> Array:
     """:func:`theorem1_penalty` minimised over candidate values ``rhos`` (R,) of the free
@@ -207,11 +217,7 @@ def theorem1_penalty_over_rho(gains: Theorem1Gains, bounds: Theorem1Bounds, rhos
     some rho satisfies its conditions, so the penalty is zero when some candidate does with
     margin ``delta``. The gradient is that of the best candidate (a min is differentiable
     almost everywhere)."""
-    if not isinstance(rhos, jax.core.Tracer):  # checked where concrete (a jit may trace it)
-        r = np.asarray(rhos, dtype=float)
-        if r.ndim != 1 or not bool(np.all(r > 0)):
-            raise InputError("rhos must be a 1-D array of positive candidate values")
-    rhos = jnp.asarray(rhos, dtype=float)
+    rhos = _candidate_rhos(rhos)
     return jnp.min(jax.vmap(lambda r: theorem1_penalty(gains, bounds._replace(rho=r),
                                                        delta))(rhos))
 
@@ -244,9 +250,7 @@ def q_matrix(gains: Theorem1Gains, bounds: Theorem1Bounds) -> Array:
 def theorem1_rho_scan(gains: Theorem1Gains, bounds: Theorem1Bounds, rhos) -> Theorem1Result:
     """:func:`theorem1_conditions` for each candidate rho (R,) (``bounds.rho`` is ignored):
     rho is a free constant of the proof, so the gains satisfy Theorem 1 if any rho works."""
-    rhos = jnp.asarray(rhos, dtype=float)
-    if rhos.ndim != 1 or not bool(jnp.all(rhos > 0)):
-        raise InputError("rhos must be a 1-D array of positive candidate values")
+    rhos = _candidate_rhos(rhos)
     return jax.vmap(lambda r: theorem1_conditions(gains, bounds._replace(rho=r)))(rhos)
 
 
