@@ -37,17 +37,23 @@ for s in "${steps[@]}"; do
         --batch ${CH5_BATCH:-1 1024 8192} --periods 50 --repeats 2 --grad-batch 256 --skip iterations \
         --json "$OUT/throughput_ch5.json" 2>&1 | quiet | tail -30 ;;
     tune_ch4|tune_ch4_x5)  # H200: compile ~395 s, then ~1.9 s per iteration (1024 x 0.1 s)
+      # the run lives outside $OUT (fresh per call) so that a run cut by its limit resumes from
+      # its checkpoint in the next call on the same machine; its files are copied to $OUT
       scale=0.2; [ "$s" = tune_ch4_x5 ] && scale=5.0
+      dir="${TUNE_ROOT:-runs/device}/$s"
       JAX_DEFAULT_MATMUL_PRECISION=${TUNE_PRECISION:-highest} \
       timeout "${T_TUNE:-540}" python3 -m armhand_jax.cli tune configs/ch4_regrasp.yaml \
         --worlds "${TUNE_WORLDS:-1024}" --iterations "${TUNE_ITERS:-50}" \
-        --duration "${TUNE_DURATION:-0.1}" --start-scale $scale --no-progress \
-        --out "$OUT/$s" 2>&1 | quiet | tail -8
-      JAX_DEFAULT_MATMUL_PRECISION=${TUNE_PRECISION:-highest} \
-      timeout 120 python3 -m armhand_jax.cli validate configs/ch4_regrasp.yaml \
-        --params "$OUT/$s/params.json" --worlds 8 --duration "${TUNE_DURATION:-0.1}" \
-        --engine "${VALIDATE_ENGINE:-mujoco}" \
-        --out "$OUT/$s/validate" 2>&1 | quiet | tail -5 ;;
+        --duration "${TUNE_DURATION:-0.1}" --start-scale $scale --no-progress --resume --set tune.checkpoint_every=${TUNE_CKPT:-1} \
+        --out "$dir" 2>&1 | quiet | tail -8
+      if [ "${VALIDATE:-1}" = 1 ] && [ -f "$dir/params.json" ]; then
+        JAX_DEFAULT_MATMUL_PRECISION=${TUNE_PRECISION:-highest} \
+        timeout 120 python3 -m armhand_jax.cli validate configs/ch4_regrasp.yaml \
+          --params "$dir/params.json" --worlds 8 --duration "${TUNE_DURATION:-0.1}" \
+          --engine "${VALIDATE_ENGINE:-mujoco}" \
+          --out "$dir/validate" 2>&1 | quiet | tail -5
+      fi
+      mkdir -p "$OUT/$s" && cp -r "$dir"/. "$OUT/$s"/ ;;
     compare_ch4)
       timeout "${T_CMP:-200}" python3 benchmarks/tuning.py configs/ch4_regrasp.yaml \
         --set tune.worlds=256 --set tune.duration=0.1 --set tune.start_scale=0.2 \
