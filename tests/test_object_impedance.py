@@ -889,3 +889,114 @@ def test_object_filter_is_a_first_order_lag_of_the_measured_pose():
     w = worlds.build({"name": "planar", "object": "ellipse"})
     with pytest.raises(InputError, match="object_filter"):
         control.make("object_impedance", w.system, w, {"object_filter": -1.0})
+
+
+# --------------------------------------------------------------------------------------------
+# internal motions: per-joint posture spring and the joint-limit cost (3.44) in the null space
+# --------------------------------------------------------------------------------------------
+
+
+def test_null_space_acceleration_vector_stiffness_equals_the_scalar_when_entries_agree():
+    q, q_ref = RNG.uniform(-1.5, 1.5, size=5), RNG.uniform(-1.5, 1.5, size=5)
+    a_s = oi.null_space_acceleration(jnp.array(q), jnp.array(q_ref), 400.0)
+    a_v = oi.null_space_acceleration(jnp.array(q), jnp.array(q_ref), jnp.full(5, 400.0))
+    np.testing.assert_allclose(a_v, a_s, rtol=1e-12)
+    np.testing.assert_allclose(a_s, -400.0 * (q - q_ref), rtol=1e-12)
+    k = np.array([1.0, 2.0, 3.0, 4.0, 5.0])
+    np.testing.assert_allclose(oi.null_space_acceleration(jnp.array(q), jnp.array(q_ref),
+                                                          jnp.array(k)), -k * (q - q_ref),
+                               rtol=1e-12)
+    with pytest.raises(InputError, match="stiffness"):
+        oi.null_space_acceleration(jnp.array(q), jnp.array(q_ref), jnp.ones(4))
+
+
+def test_null_space_acceleration_joint_limit_term_is_minus_the_gradient_of_3_44():
+    from armhand_jax.planner.tasks import joint_limit_cost
+
+    q = jnp.array([0.3, 1.7, -1.9, 1.55, -0.2])   # two joints beyond +-1.6, three inside
+    a = np.asarray(oi.null_space_acceleration(q, q, 0.0, limit_gain=5.0))
+    # central differences of the cost (3.44) with k_j = 2, delta = 2.2 at +-1.6 rad
+    h, fd = 1e-6, np.zeros(5)
+    for j in range(5):
+        e = np.zeros(5)
+        e[j] = h
+        fd[j] = (joint_limit_cost(np.asarray(q) + e, -1.6, 1.6, 2.0, 2.2)
+                 - joint_limit_cost(np.asarray(q) - e, -1.6, 1.6, 2.0, 2.2)) / (2 * h)
+    np.testing.assert_allclose(a, -5.0 * fd, rtol=1e-5, atol=1e-9)
+    assert a[1] < 0 < a[2]                      # pushes back inside the safety range
+    np.testing.assert_array_equal(a[[0, 3, 4]], 0.0)
+    # finite gradient through it, at a joint on a threshold too
+    g = jax.grad(lambda x: jnp.sum(oi.null_space_acceleration(x, q, 3.0, 5.0) ** 2))(
+        q.at[0].set(1.6))
+    assert np.all(np.isfinite(np.asarray(g)))
+
+
+def test_projected_null_space_acceleration_lies_in_the_null_space_of_j_p():
+    """The posture/joint-limit term changes y only by N(J_p) a_0: J_p (y1 - y0) = 0 for a
+    per-joint stiffness and the joint-limit term, with y1 - y0 = N(J_p) a_0 exactly."""
+    jac = jax.jacfwd(_tip3)
+    q, qd = RNG.uniform(0.2, 1.0, size=3), RNG.normal(size=3)
+    J = np.asarray(jac(jnp.array(q)))
+    Jdq = oi.jacobian_rate_term(jac, jnp.array(q), jnp.array(qd))
+    p_f = RNG.normal(size=2)
+    args = (jnp.array(J), Jdq, jnp.array(qd), jnp.array(p_f), jnp.ones(2), 900.0, 800.0)
+    q_ref = q + np.array([0.3, -0.2, 0.1])
+    qq = jnp.array(q).at[2].set(1.8)             # beyond the threshold: the limit term acts
+    a0 = oi.null_space_acceleration(qq, jnp.array(q_ref), jnp.array([5.0, 400.0, 2500.0]),
+                                    limit_gain=50.0)
+    y0 = np.asarray(oi.direct_force_acceleration(*args, K_q0=10.0))
+    y1 = np.asarray(oi.direct_force_acceleration(*args, K_q0=10.0, null_acc=a0))
+    N = np.eye(3) - np.linalg.pinv(J) @ J
+    np.testing.assert_allclose(J @ (y1 - y0), 0.0, atol=1e-9)
+    np.testing.assert_allclose(y1 - y0, N @ np.asarray(a0), rtol=1e-8, atol=1e-10)
+    assert np.linalg.norm(y1 - y0) > 1e-2
+
+
+def test_controller_per_joint_null_stiffness_equal_entries_give_the_scalar_torques(planar_ctrl):
+    from armhand_jax import control
+
+    w, ctrl, params, sm, init, step = planar_ctrl
+    n = w.system.n
+    ctrl_v, params_v = control.make("object_impedance", w.system, w,
+                                    {"k_fgrad": 30.0, "k_o": 12.0,
+                                     "null_stiffness": [400.0] * n})
+    obs, _ = _obs_at(w, sm, qvel_sys=RNG.normal(size=n) * 0.1)
+    st = init(params, obs)
+    moved = obs._replace(q=obs.q + 0.05 * jnp.asarray(RNG.normal(size=n), obs.q.dtype))
+    _, cmd_s, _ = step(params, st, moved, 0.0)
+    _, cmd_v, _ = jax.jit(ctrl_v.step)(params_v, st, moved, 0.0)
+    np.testing.assert_allclose(cmd_v.tau, cmd_s.tau, rtol=1e-6, atol=1e-6)
+    # a different per-joint stiffness changes the torques; wrong shapes and signs are refused
+    ctrl_w, params_w = control.make("object_impedance", w.system, w,
+                                    {"k_fgrad": 30.0, "k_o": 12.0,
+                                     "null_stiffness": [25.0] * 2 + [2500.0] * (n - 2)})
+    _, cmd_w, _ = jax.jit(ctrl_w.step)(params_w, st, moved, 0.0)
+    assert float(jnp.max(jnp.abs(cmd_w.tau - cmd_s.tau))) > 1e-3
+    with pytest.raises(InputError, match="null_stiffness"):
+        control.make("object_impedance", w.system, w, {"null_stiffness": [1.0, 2.0]})
+    with pytest.raises(InputError, match="null_stiffness"):
+        control.make("object_impedance", w.system, w, {"null_stiffness": -1.0})
+    with pytest.raises(InputError, match="joint_limit_range"):
+        control.make("object_impedance", w.system, w, {"joint_limit_gain": 1.0,
+                                                       "joint_limit_range": [1.6, -1.6]})
+
+
+def test_following_the_planned_motion_uses_the_planned_twist_at_the_contacts():
+    """follow_object="planned": the finger law of "measured" with the object's measured twist
+    replaced by the planned v_od (4.1): the task accelerations of the two differ by
+    K_d / M_d (v_od - v_o) at the contact points (the object level is the same in both)."""
+    obj, tgt, con, fin = _planar_scene(np.random.default_rng(3))
+    g = oi.default_gains()
+    tau_p, info_p = oi.control_law(g, obj, tgt, con, fin, planar=True, follow_object="planned")
+    _, info_m2 = oi.control_law(g, obj, tgt, con, fin, planar=True, follow_object=True)
+    rows = (3 * np.arange(4)[:, None] + np.array([0, 2])[None]).reshape(-1)
+    J = np.asarray(fin.J_p)[rows]
+    r = np.asarray(con.r)
+    v_pts = lambda v: (np.asarray(v)[None, :3] + np.cross(np.asarray(v)[None, 3:], r)  # noqa: E731
+                       ).reshape(-1)[rows]
+    dy_task = J @ (np.asarray(info_p["y"]) - np.asarray(info_m2["y"]))
+    np.testing.assert_allclose(dy_task, 900.0 * (v_pts(tgt.v_od) - v_pts(obj.v_o)),
+                               rtol=1e-6, atol=1e-6)
+    assert np.all(np.isfinite(np.asarray(tau_p)))
+    with pytest.raises(InputError, match="follow_object"):
+        oi.control_law(g, obj, tgt, con, fin, planar=True, follow_object="plan")

@@ -31,7 +31,8 @@ Sign conventions that the printed equations leave open (see each docstring):
 Choices of the :func:`object_impedance` Controller beyond the printed equations (each off or
 neutral by default unless stated): the finger-level gains k_fc, k_fnabla are read with positions
 in millimetres (``length_unit=1e-3``, on by default, see its docstring); an optional posture
-spring on the internal motions (``null_stiffness``); optional contact-model weights of the grasp
+spring on the internal motions (``null_stiffness``, per joint or for all) and a joint-limit
+cost (3.44) in the null space (``joint_limit_gain``); optional contact-model weights of the grasp
 pseudo-inverse (2.70) (``tangential_weight``); a damped fingertip pseudo-inverse (``damping``).
 """
 
@@ -444,6 +445,49 @@ def direct_force_acceleration(
     return y
 
 
+def null_space_acceleration(
+    q: Array,
+    q_ref: Array,
+    stiffness: Array | float,
+    limit_gain: Array | float = 0.0,
+    q_low: Array | float = -1.6,
+    q_high: Array | float = 1.6,
+    limit_k: Array | float = 2.0,
+    limit_delta: Array | float = 2.2,
+) -> Array:
+    """Internal-motion acceleration a_0 (n,) for the ``null_acc`` of
+    :func:`direct_force_acceleration`: the negative gradient of a posture and joint-limit cost,
+
+        a_0 = -nabla_q C(q),  C = 1/2 (q - q_ref)^T K_qp (q - q_ref) + k_nabla C_JL(q),
+
+    with K_qp = diag(``stiffness``) (1/s^2; a scalar or the (n,) diagonal, per joint) and C_JL the
+    joint-limit cost (3.44) (:func:`armhand_jax.planner.tasks.joint_limit_cost`, zero inside the
+    safety thresholds [q_low, q_high], rad; k_j = ``limit_k``, delta = ``limit_delta``; defaults
+    the case study of 3.2.4: +-1.6 rad, k_j = 2, delta = 2.2), weighted by k_nabla =
+    ``limit_gain`` (1/s^2). Projected by N(J_p) it is the fictitious force of (3.10) moved to the
+    acceleration level of (4.7): it changes only the internal motions, never the fingertips.
+    Not in chapter 4. A per-joint K_qp chooses where the internal motions settle: at rest
+    N(J_p) K_qp (q - q_ref) = 0, i.e. q minimises the weighted distance to q_ref among the joint
+    vectors with the same fingertips, so joints with a large K_qp stay near q_ref and those with
+    a small one (e.g. the arms) carry the motion. Smooth in q (the cost (3.44) in its continuous
+    form has a continuous gradient), so ``grad`` through it is finite.
+
+    q, q_ref: (n,); q_low, q_high, limit_k, limit_delta: scalars or (n,).
+    """
+    from armhand_jax.planner.tasks import joint_limit_cost
+
+    n = _shape(q)[0] if _shape(q) else 0
+    _require("q", q, (n,))
+    _require("q_ref", q_ref, (n,), "same length as q")
+    _require_diag("stiffness", stiffness, n)
+    a0 = -jnp.asarray(stiffness, q.dtype) * (q - q_ref)
+    if isinstance(limit_gain, (int, float)) and limit_gain == 0:
+        return a0
+    grad_jl = jax.grad(joint_limit_cost)(q, jnp.asarray(q_low, q.dtype),
+                                         jnp.asarray(q_high, q.dtype), limit_k, limit_delta)
+    return a0 - limit_gain * grad_jl
+
+
 def direct_force_torques(
     B: Array, c: Array, g: Array, y: Array, J_c: Array, h_c: Array
 ) -> Array:
@@ -553,7 +597,7 @@ def control_law(
     length_unit: float = 1.0,
     null_acc: Array | None = None,
     tangential_weight: float = 1.0,
-    follow_object: bool = False,
+    follow_object: bool | str = False,
 ) -> tuple[Array, dict[str, Array]]:
     """Joint torques (n,) of the chapter 4 controller, (4.1)-(4.7), and its intermediate values.
 
@@ -571,10 +615,12 @@ def control_law(
     ``tangential_weight`` (static): w_t of :func:`contact_weights` for the weighted
     pseudo-inverse of G (1: the plain pseudo-inverse of (4.1)).
     ``follow_object`` (static; not in the thesis): damp the fingertips' velocity relative to
-    the object's material points at the contacts, v_o + w_o x r_j (measured twist), and feed
+    the object's material points at the contacts, v_o + w_o x r_j (measured twist; True or
+    ``"measured"``) or v_od + w_od x r_j (the planned twist of (4.1); ``"planned"``), and feed
     forward their desired acceleration vdot_od + wdot_od x r_j, instead of damping the
     absolute fingertip velocity as (4.6) does (``pdot_ref``/``acc_ref`` of
-    :func:`direct_force_acceleration`).
+    :func:`direct_force_acceleration`). ``"planned"`` is a pure feedforward of the planned
+    motion: the fingertips are still damped against any deviation of the object from it.
 
     Returns (tau, info) with info: h_delta (6,), wrench (6,), f_cEd, f_cId, f_cd (3N,), p_fc,
     p_fnabla (N d,), y (n,).
@@ -598,8 +644,12 @@ def control_law(
     m, n = _shape(J_p)
     per_coord = lambda g: jnp.repeat(g, len(dims))  # noqa: E731  (N,) -> (N d,)
     pdot_ref = acc_ref = None
+    if follow_object not in (False, True, "measured", "planned"):
+        raise InputError(f"follow_object must be False, True, 'measured' or 'planned', got "
+                         f"{follow_object!r}")
     if follow_object:
-        v_pts = obj.v_o[None, :3] + jnp.cross(obj.v_o[None, 3:], contacts.r)
+        v_ref = target.v_od if follow_object == "planned" else obj.v_o
+        v_pts = v_ref[None, :3] + jnp.cross(v_ref[None, 3:], contacts.r)
         a_pts = target.vdot_od[None, :3] + jnp.cross(target.vdot_od[None, 3:], contacts.r)
         pdot_ref = jnp.reshape(v_pts, (-1,))[rows]
         acc_ref = jnp.reshape(a_pts, (-1,))[rows]
@@ -823,11 +873,13 @@ def object_impedance(
     grasp_damping: float = grasp.DEFAULT_DAMPING,
     projection_iterations: int = 3,
     length_unit: float = 1e-3,
-    null_stiffness: float = 0.0,
+    null_stiffness=0.0,
+    joint_limit_gain: float = 0.0,
+    joint_limit_range=1.6,
     tangential_weight: float = 1.0,
     contact_points: str = "kinematic",
     object_filter: float = 0.0,
-    follow_object: bool = False,
+    follow_object: bool | str = False,
 ):
     """The chapter 4 controller (4.1)-(4.7) as a :class:`~armhand_jax.control.base.Controller`;
     returns ``(controller, params)``.
@@ -863,6 +915,16 @@ def object_impedance(
         y += N(J_p) (-K_qp (q - q_ref)) with q_ref the joints at init. Not in the thesis (0,
         the default, is (4.7) as printed): with only the damping K_q0 the internal motions
         integrate every unmodelled torque (friction, the 90 % link masses) into a drift.
+        A scalar, or the (n,) per-joint diagonal of K_qp: the internal motions then settle
+        where the K_qp-weighted distance to q_ref is least (:func:`null_space_acceleration`),
+        so stiff joints (e.g. the fingers) stay near their initial posture and soft ones (the
+        arms) carry the motion.
+      joint_limit_gain: k_nabla (1/s^2) of the joint-limit cost (3.44) in the null space,
+        y += -k_nabla N(J_p) nabla C_JL, the constraint term (3.10) of chapter 3 at the
+        acceleration level (:func:`null_space_acceleration`, k_j = 2, delta = 2.2 as in
+        3.2.4). 0 (default): off.
+      joint_limit_range: the safety thresholds of (3.44), rad: a scalar r (thresholds +-r,
+        default 1.6 as in 3.2.4) or a pair (q_low, q_high) of scalars or (n,) vectors.
       tangential_weight: w_t of :func:`contact_weights`: the weighted pseudo-inverse (2.70) of
         G in (4.1) and 4.2.1 (1, the default: the plain pseudo-inverse as printed).
       contact_points: where the pad sphere centres, and so the contact points and normals, come
@@ -879,9 +941,12 @@ def object_impedance(
         degrees every period, and so do the desired forces.
       follow_object: the finger law damps the fingertips' velocity relative to the object's
         contact points and feeds forward the planned object acceleration (``follow_object``
-        of :func:`control_law`); False (default) is (4.6) as printed, which damps the absolute
-        fingertip velocity, so that during the 4.2.2 motion (up to 84 mm/s) the fingers brake
-        against the object and slide along its surface.
+        of :func:`control_law`): True or ``"measured"`` relative to the measured object twist,
+        ``"planned"`` relative to the planned one (a feedforward of the trajectory of (4.1)).
+        False (default) is (4.6) as printed, which damps the absolute fingertip velocity: to
+        move at v the fingers need the force error K_d v / (K_pf k_fc), about 3 N per finger at
+        the 84 mm/s peak of the 4.2.2 motion with the thesis's gains, so the fingers brake
+        against the object and the object lags its plan by several millimetres.
 
     Returns:
       ``(controller, params)``; ``params`` is a :class:`Gains` of raw log-gains
@@ -920,17 +985,46 @@ def object_impedance(
     dt = float(system.mj_model.opt.timestep) if period is None else float(period)
     if dt <= 0:
         raise InputError(f"object_impedance: period must be positive, got {period}")
-    null_stiffness = float(null_stiffness)
+    null_stiffness = np.asarray(null_stiffness, dtype=float)
+    if null_stiffness.shape not in ((), (n,)):
+        raise InputError(f"object_impedance: null_stiffness must be a scalar or ({n},) (one per "
+                         f"joint), got shape {null_stiffness.shape}")
+    if not np.all(null_stiffness >= 0):
+        raise InputError(f"object_impedance: null_stiffness must be >= 0, got {null_stiffness}")
+    joint_limit_gain = float(joint_limit_gain)
+    if not joint_limit_gain >= 0:
+        raise InputError(f"object_impedance: joint_limit_gain must be >= 0, got "
+                         f"{joint_limit_gain}")
+    try:
+        r = abs(float(joint_limit_range))
+    except (TypeError, ValueError):
+        r = None
+    if r is not None:
+        q_low, q_high = -r * np.ones(n), r * np.ones(n)
+    else:
+        try:
+            q_low, q_high = (np.broadcast_to(np.asarray(v, float), (n,)).copy()
+                             for v in joint_limit_range)
+        except (TypeError, ValueError):
+            raise InputError(f"object_impedance: joint_limit_range must be a scalar or a pair "
+                             f"(q_low, q_high) of scalars or ({n},), got {joint_limit_range}"
+                             ) from None
+    if not np.all(q_low < q_high):
+        raise InputError(f"object_impedance: joint_limit_range needs q_low < q_high, got "
+                         f"{joint_limit_range}")
+    use_null = bool(np.any(null_stiffness > 0) or joint_limit_gain > 0)
     tangential_weight = float(tangential_weight)
     if not tangential_weight > 0:
         raise InputError(f"object_impedance: tangential_weight must be > 0, got "
                          f"{tangential_weight}")
-    if not null_stiffness >= 0:
-        raise InputError(f"object_impedance: null_stiffness must be >= 0, got {null_stiffness}")
     object_filter = float(object_filter)
     if not object_filter >= 0:
         raise InputError(f"object_impedance: object_filter must be >= 0, got {object_filter}")
     alpha = 1.0 if object_filter == 0 else dt / (object_filter + dt)
+    follow_mode = follow_object if isinstance(follow_object, str) else bool(follow_object)
+    if follow_mode not in (False, True, "measured", "planned"):
+        raise InputError(f"object_impedance: follow_object must be false, true, 'measured' or "
+                         f"'planned', got {follow_object!r}")
     if contact_points not in ("kinematic", "measured"):
         raise InputError(f"object_impedance: contact_points must be 'kinematic' or 'measured', "
                          f"got {contact_points!r}")
@@ -1012,12 +1106,13 @@ def object_impedance(
         fingers = FingerTerms(qdot=obs.qd, J_p=J_p, Jdot_qdot=J_dot @ obs.qd, B=jd.mass,
                               c=jd.bias - jd.gravity, g=jd.gravity, J_c=J_p)
         target = object_target(traj, state.p0, state.R0, t)
-        null_acc = None if null_stiffness == 0 else -null_stiffness * (obs.q - state.q_ref)
+        null_acc = None if not use_null else null_space_acceleration(
+            obs.q, state.q_ref, null_stiffness, joint_limit_gain, q_low, q_high)
         tau, info = control_law(g, obj, target, ContactTerms(r, normals, f_c, f_nabla), fingers,
                                 planar=planar, damping=damping, grasp_damping=grasp_damping,
                                 length_unit=length_unit, null_acc=null_acc,
                                 tangential_weight=tangential_weight,
-                                follow_object=bool(follow_object))
+                                follow_object=follow_mode)
         f_nd = -jnp.sum(info["f_cd"].reshape(N, 3) * normals, axis=1)
         eta, eps = orientation_error(obj.R_o, target.R_od)
         info = dict(info, grasp_cost=U, f_nabla=f_nabla, xi=xi, contact_points=r + obj.p_o,
