@@ -128,6 +128,34 @@ def test_environment_interaction_force_and_its_prediction():
     assert "interaction_force_final_N" in ev["summary"]
 
 
+
+def test_unilateral_environment_pushes_only_below_the_surface_and_has_no_horizontal_force():
+    """The unilateral surface at z_r: the object held at the impedance's equilibrium below it
+    (z_o = (K_p z_od + K_e z_r) / (K_p + K_e)) feels K_e (z_r - z_o) upwards and nothing along
+    x, whatever its x; above the surface it feels nothing and the prediction is zero."""
+    K_e, x_r, K_p = np.array([5000.0, 5000.0, 0.0]), np.array([0.0, 0.06, 0.0]), 1000.0
+    env = {"stiffness": K_e.tolist(), "rest": x_r.tolist(), "unilateral": True}
+    for z_od, touching in ((0.05, True), (0.08, False)):
+        traj = _synthetic(W=1)
+        z_o = (K_p * z_od + K_e[1] * x_r[1]) / (K_p + K_e[1]) if touching else z_od
+        traj["info.p_od"][0, :, 0], traj["info.p_od"][0, :, 2] = 0.05, z_od
+        traj["object_pos"][0, :, 0], traj["object_pos"][0, :, 2] = 0.05, z_o
+        cfg = _cfg("environment", environment=env)
+        cfg["controller"]["params"]["K_p"] = K_p
+        w = ch4.evaluate(cfg, traj, None)["worlds"][0]
+        h_z = K_e[1] * (x_r[1] - z_o) if touching else 0.0
+        assert w["interaction_force_final_xz_N"] == pytest.approx([0.0, h_z])
+        assert w["interaction_force_predicted_xz_N"] == pytest.approx([0.0, h_z])
+        if touching:
+            assert h_z > 0
+            assert w["interaction_force_rel_error"] == pytest.approx(0.0, abs=1e-9)
+        else:
+            assert w["interaction_force_rel_error"] is None
+    # the bilateral spring of (4.10) at the same poses pulls along x too
+    h = ch4.interaction_force(np.array([0.05, 0.05]), K_e[:2], x_r[:2], unilateral=False)
+    assert h == pytest.approx([-250.0, 50.0])
+
+
 def test_unknown_case_names_the_valid_ones():
     from armhand_jax.errors import ConfigError
 

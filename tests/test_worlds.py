@@ -505,9 +505,11 @@ def test_mjx_steps_the_wam_world_like_mujoco(wam_world):
 def test_elastic_environment_is_the_spring_of_4_10():
     """h_e = -K_e (x_o - x_r) with K_e = diag{5 N/mm, 5 N/mm, 0} and x_r = [0, 60 mm, 0]: the
     passive forces MuJoCo applies to the object's joints at a displaced pose."""
-    cfg = load_config("configs/ch4_environment.yaml")
+    cfg = load_config("configs/ch4_environment.yaml").with_overrides(
+        ["world.params.environment.unilateral=false"])
     w = worlds.build(cfg.world, cfg.sim)
     m = w.mj_model
+    assert m.ntendon == 0
     d = mujoco.MjData(m)
     mujoco.mj_resetDataKeyframe(m, d, 0)
     adr = m.jnt_qposadr[_jid(m, "object_x")]
@@ -520,3 +522,44 @@ def test_elastic_environment_is_the_spring_of_4_10():
     # without the environment the object's joints carry no spring
     w0 = worlds.build(load_config("configs/ch4_object_motion.yaml").world, cfg.sim)
     assert np.all(w0.mj_model.jnt_stiffness[[_jid(m, "object_x"), _jid(m, "object_z")]] == 0)
+
+
+def test_unilateral_environment_is_a_frictionless_surface_at_the_rest_height_in_mujoco_and_mjx():
+    """environment.unilateral: the passive force on the object's joints is [0, K_e,z (z_r -
+    z_o), 0] while the CoG is below z_r = 60 mm and zero above it, whatever x; MuJoCo C and MJX
+    compute the same force, equal to the world's K_e and x_r at every penetration."""
+    from mujoco import mjx
+
+    cfg = load_config("configs/ch4_environment.yaml").with_overrides(
+        ["world.params.environment.unilateral=true"])
+    env = cfg.world.params.environment
+    k_z, z_r = float(env.stiffness[1]), float(env.rest[1])
+    w = worlds.build(cfg.world, cfg.sim)
+    m = w.mj_model
+    mx = mjx.put_model(m)
+    d = mujoco.MjData(m)
+    mujoco.mj_resetDataKeyframe(m, d, 0)
+    adr = m.jnt_qposadr[_jid(m, "object_x")]
+    dof = m.jnt_dofadr[_jid(m, "object_x")]
+    z0 = float(cfg.world.params.object_pos[1])
+    for dx, z, rot in ((0.013, 0.15, 0.0), (0.05, 0.061, 0.1), (0.05, 0.055, 0.2),
+                       (-0.02, 0.03, -0.1)):
+        d.qpos[adr:adr + 3] = [dx, z - z0, rot]
+        d.qvel[:] = 0.0
+        mujoco.mj_forward(m, d)
+        want = np.array([0.0, k_z * max(z_r - z, 0.0), 0.0])
+        np.testing.assert_allclose(d.qfrc_passive[dof:dof + 3], want, atol=1e-9)
+        dm = mjx.forward(mx, mjx.put_data(m, d))
+        np.testing.assert_allclose(np.asarray(dm.qfrc_passive)[dof:dof + 3], want, atol=1e-6)
+    # the evaluator's force law is the same
+    from armhand_jax.cases import ch4
+
+    h = ch4.interaction_force(np.array([0.05, 0.055]), np.array(env.stiffness[:2]),
+                              np.array(env.rest[:2]), unilateral=True)
+    np.testing.assert_allclose(h, [0.0, k_z * (z_r - 0.055)])
+    # a damper would act off the surface too: refused
+    bad = load_config("configs/ch4_environment.yaml").with_overrides(
+        ["world.params.environment.unilateral=true",
+         "world.params.environment.damping=[0.0,10.0,0.0]"])
+    with pytest.raises(ConfigError, match="damping"):
+        worlds.build(bad.world, bad.sim)

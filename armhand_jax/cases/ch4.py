@@ -18,10 +18,13 @@ worlds as the worst world: max of errors, costs and forces, any of the flags):
   the orientation at t = 0 is taken as the desired one);
 * ``contact_lost``: a plant normal force <= 0 at any record; ``normal_force_min_N``;
 * environment only, (4.10): the interaction force h_e = -K_e (x_o - x_r) on the object (K_e,
-  x_r from ``world.params.environment``), ``interaction_force_final_N`` = |h_e| (x, z) averaged
+  x_r from ``world.params.environment``; with ``unilateral`` the one-sided frictionless surface
+  at z_r, h_e = [0, K_e,z max(z_r - z_o, 0)], :func:`interaction_force`),
+  ``interaction_force_final_N`` = |h_e| (x, z) averaged
   over the last 10 %, and what the impedance (4.2) predicts at rest with exact force tracking:
   h_Delta = h_e, K_p (p_od - p_o) = -K_e (p_o - x_r), so p_o = (K_p p_od + K_e x_r) / (K_p + K_e)
-  and h_e = K_e K_p / (K_p + K_e) (x_r - p_od) per axis (``interaction_force_predicted_N``,
+  and h_e = K_e K_p / (K_p + K_e) (x_r - p_od) per axis (for the surface: its z entry while
+  z_od < z_r, else zero) (``interaction_force_predicted_N``,
   with p_od the planned final position (start + ``controller.params.trajectory.
   displacement``, else the last logged p_od) and K_p the controller's ``params.K_p``).
 
@@ -100,24 +103,53 @@ def _object_ipos(setup) -> np.ndarray:
         return np.zeros(3)
 
 
-def environment_params(cfg) -> tuple[np.ndarray, np.ndarray]:
-    """(K_e (3,), x_r (3,)) of (4.10) from ``world.params.environment`` (planar x, z, theta;
-    defaults of the planar world where the config gives none)."""
+def _environment(cfg) -> dict:
     from armhand_jax.worlds import planar
 
     env = dict(planar.DEFAULTS["environment"]) if hasattr(planar, "DEFAULTS") else {}
     env.update(_plain(_get(cfg, "world.params.environment", {}) or {}))
+    return env
+
+
+def environment_params(cfg) -> tuple[np.ndarray, np.ndarray]:
+    """(K_e (3,), x_r (3,)) of (4.10) from ``world.params.environment`` (planar x, z, theta;
+    defaults of the planar world where the config gives none)."""
+    env = _environment(cfg)
     return (np.asarray(env.get("stiffness", [0.0, 0.0, 0.0]), float),
             np.asarray(env.get("rest", [0.0, 0.0, 0.0]), float))
 
 
+def environment_unilateral(cfg) -> bool:
+    """Whether the environment is the planar world's one-sided frictionless surface at the
+    rest height (``world.params.environment.unilateral``, see :mod:`armhand_jax.worlds.planar`)."""
+    return bool(_environment(cfg).get("unilateral", False))
+
+
+def interaction_force(p: np.ndarray, K_e: np.ndarray, x_r: np.ndarray,
+                      unilateral: bool = False) -> np.ndarray:
+    """Interaction force h_e (..., 2) (x, z) on the object at CoG positions p (..., 2) (x, z):
+    (4.10) h_e = -K_e (p - x_r) per axis, or for the ``unilateral`` surface [0, K_e,z max(z_r -
+    z, 0)] (no horizontal force, a push only below the rest height). K_e, x_r: (2,)."""
+    p, K_e, x_r = np.asarray(p, float), np.asarray(K_e, float), np.asarray(x_r, float)
+    if not unilateral:
+        return -(p - x_r) * K_e
+    h = np.zeros_like(p)
+    h[..., 1] = K_e[1] * np.maximum(x_r[1] - p[..., 1], 0.0)
+    return h
+
+
 def predicted_interaction_force(K_p: np.ndarray, K_e: np.ndarray, p_od: np.ndarray,
-                                x_r: np.ndarray) -> np.ndarray:
+                                x_r: np.ndarray, unilateral: bool = False) -> np.ndarray:
     """Steady interaction force h_e (2,) (x, z) of the impedance (4.2) against (4.10):
-    K_e K_p / (K_p + K_e) (x_r - p_od), per axis; K_p, K_e, p_od, x_r: (2,)."""
+    K_e K_p / (K_p + K_e) (x_r - p_od), per axis; K_p, K_e, p_od, x_r: (2,). For the
+    ``unilateral`` surface: the z entry where p_od lies below the surface (z_od < z_r, so the
+    object presses on it at rest), zero otherwise, and no x entry."""
     K_p, K_e = np.asarray(K_p, float), np.asarray(K_e, float)
     k = np.where(K_p + K_e > 0, K_p * K_e / np.where(K_p + K_e > 0, K_p + K_e, 1.0), 0.0)
-    return k * (np.asarray(x_r, float) - np.asarray(p_od, float))
+    h = k * (np.asarray(x_r, float) - np.asarray(p_od, float))
+    if unilateral:
+        h = np.array([0.0, max(float(h[1]), 0.0)])
+    return h
 
 
 def _pose_errors(traj: Mapping, w: int, ipos: np.ndarray) -> tuple:
@@ -142,8 +174,8 @@ def _pose_errors(traj: Mapping, w: int, ipos: np.ndarray) -> tuple:
 
 def world_metrics(traj: Mapping, w: int, case: str, ipos: np.ndarray | None = None,
                   K_e: np.ndarray | None = None, x_r: np.ndarray | None = None,
-                  K_p: np.ndarray | None = None, p_od_final: np.ndarray | None = None
-                  ) -> dict:
+                  K_p: np.ndarray | None = None, p_od_final: np.ndarray | None = None,
+                  unilateral: bool = False) -> dict:
     """Metrics of world ``w`` of a trajectory dict (see the module docstring).
     ``p_od_final`` (2,): the planned final (x, z) of the object for the interaction-force
     prediction (default: the last logged p_od, which a diverged run freezes early)."""
@@ -180,10 +212,10 @@ def world_metrics(traj: Mapping, w: int, case: str, ipos: np.ndarray | None = No
     if case == "environment" and K_e is not None:
         K = np.asarray(K_e, float)[:2]
         xr = np.asarray(x_r, float)[:2]
-        h_e = -(cog[:, [0, 2]] - xr) * K              # (T, 2) x, z
+        h_e = interaction_force(cog[:, [0, 2]], K, xr, unilateral)   # (T, 2) x, z
         hn = np.linalg.norm(h_e, axis=1)
         p_end = p_od[-1, [0, 2]] if p_od_final is None else np.asarray(p_od_final, float)
-        pred = predicted_interaction_force(np.asarray(K_p, float), K, p_end, xr)
+        pred = predicted_interaction_force(np.asarray(K_p, float), K, p_end, xr, unilateral)
         out.update(
             interaction_force_final_N=float(hn[fin].mean()),
             interaction_force_final_xz_N=[float(v) for v in h_e[fin].mean(axis=0)],
@@ -249,8 +281,9 @@ def evaluate(cfg, traj: Mapping, setup) -> dict:
         disp = np.asarray(disp, float)
         p0 = np.asarray(traj["info.p_od"], float)[:, 0][:, [0, 2]]
         p_end = p0 + (disp[:2] if disp.shape == (3,) else disp[[0, 2]])
+    uni = case == "environment" and environment_unilateral(cfg)
     worlds = [world_metrics(traj, w, case, ipos, K_e, x_r, K_p,
-                            None if p_end is None else p_end[w]) for w in range(W)]
+                            None if p_end is None else p_end[w], uni) for w in range(W)]
     for w in worlds:
         w["aims"] = aims(case, w)
     summary = _summarise([{k: v for k, v in w.items() if k != "aims"} for w in worlds])
@@ -334,7 +367,7 @@ def plots(out: str, cfg, traj: Mapping, setup) -> list[str]:
 
     if case == "environment":
         K_e, x_r = environment_params(cfg)
-        h_e = -(cog[:, [0, 2]] - x_r[:2]) * K_e[:2]
+        h_e = interaction_force(cog[:, [0, 2]], K_e[:2], x_r[:2], environment_unilateral(cfg))
         fig, ax = plt.subplots(figsize=(7, 3))
         ax.plot(t, np.linalg.norm(h_e, axis=1), lw=0.8, label="|h_e| (4.10)")
         ax.axhline(ev["interaction_force_predicted_N"], ls="--", color="k",

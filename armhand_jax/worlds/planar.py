@@ -41,7 +41,12 @@ g(q) - J_c^T f_c.
 
 The elastic environment of (4.10), h_e = -K_e (x_o - x_r), is realised exactly as linear
 springs on the object's three planar joints (joint ``stiffness`` with ``springref`` at the rest
-pose x_r), a bilateral spring acting at the object CoG as the thesis writes it.
+pose x_r), a bilateral spring acting at the object CoG as the thesis writes it. With
+``environment.unilateral`` it is a frictionless elastic surface at the rest height z_r instead:
+h_e,z = K_e,z max(z_r - z_o, 0) at the CoG, zero above the surface, and no horizontal force
+(K_e,x unused); realised as a fixed tendon on ``object_z`` whose spring has the dead band
+[z_r - z_0, 1e3 m] (``springlength`` with two values), a passive force that MuJoCo and MJX
+compute alike (exact, not a soft constraint). The rotational entry stays a joint spring.
 
 Surface charts (recorded in the world metadata): box faces use ξ = u, the coordinate along the
 face from its centre in the direction c_u = n × y (counter-clockwise in the x-z plane seen with x
@@ -146,6 +151,11 @@ DEFAULTS: dict = {
         "stiffness": [5000.0, 5000.0, 0.0],   # N/m, N/m, N m/rad (K_e = diag{5 N/mm, 5 N/mm, 0})
         "damping": [0.0, 0.0, 0.0],
         "rest": [0.0, 0.06, 0.0],             # x_r: m, m, rad
+        # False: (4.10) as printed, bilateral springs. True: a frictionless surface at the rest
+        # height, pushing up with K_e,z (z_r - z_o) only while the CoG is below it (a dead-band
+        # tendon spring on object_z); the horizontal entry K_e,x is not applied (no friction
+        # along the surface), the rotational one stays a joint spring.
+        "unilateral": False,
     },
 }
 
@@ -342,8 +352,11 @@ def _object_xml(obj: str, p: Mapping) -> str:
     x0, z0 = p["object_pos"]
     env = p["environment"]
     on = bool(env["enabled"])
-    k = env["stiffness"] if on else [0.0, 0.0, 0.0]
-    c = env["damping"] if on else [0.0, 0.0, 0.0]
+    k = list(env["stiffness"]) if on else [0.0, 0.0, 0.0]
+    c = list(env["damping"]) if on else [0.0, 0.0, 0.0]
+    if on and _unilateral(env):
+        k[0] = k[1] = 0.0      # the surface: a dead-band tendon spring (_tendon_xml), no x
+        c[0] = c[1] = 0.0
     ref = [env["rest"][0] - x0, env["rest"][1] - z0, env["rest"][2]]
     o = p[obj]
     I_y = object_inertia(obj, p)
@@ -373,6 +386,37 @@ def _object_xml(obj: str, p: Mapping) -> str:
         f'  <site name="object_site" size="0.004"/>\n'
         f"</body>\n"
     )
+
+
+def _unilateral(env: Mapping) -> bool:
+    """Whether the environment is the one-sided surface (``environment.unilateral``); checks
+    that it has no damping on x, z (a tendon damper would act above the surface too)."""
+    if not bool(env.get("unilateral", False)):
+        return False
+    if any(float(v) != 0.0 for v in list(env["damping"])[:2]):
+        raise ConfigError("world.params.environment.damping: the unilateral surface is purely "
+                          "elastic; give damping 0 on x and z (a damper would act off contact)")
+    return True
+
+
+#: upper end (m) of the dead band of the unilateral surface spring: never reached
+SURFACE_FREE_LENGTH = 1e3
+
+
+def _tendon_xml(p: Mapping) -> str:
+    """The unilateral environment's surface spring (``environment.unilateral``): a fixed tendon
+    of length z_o - z_0 (the object_z coordinate) with stiffness K_e,z and the dead band
+    [z_r - z_0, SURFACE_FREE_LENGTH], so its passive force is K_e,z (z_r - z_o) below z_r and
+    zero above; empty otherwise."""
+    env = p["environment"]
+    if not (bool(env["enabled"]) and _unilateral(env)):
+        return ""
+    low = float(env["rest"][1]) - float(p["object_pos"][1])
+    return ("  <tendon>\n"
+            f'    <fixed name="environment_surface" stiffness="{fmt(env["stiffness"][1])}" '
+            f'springlength="{fmt([low, SURFACE_FREE_LENGTH])}">\n'
+            '      <joint joint="object_z" coef="1"/>\n'
+            "    </fixed>\n  </tendon>\n")
 
 
 def _asset_xml(obj: str, p: Mapping) -> str:
@@ -411,6 +455,7 @@ def mjcf(obj: str, p: Mapping, sim: Mapping | None, keyframe: str = "") -> str:
         f"{_manipulator(0, p)}{_manipulator(1, p)}{_object_xml(obj, p)}"
         f"  </worldbody>\n"
         f"  <contact>\n{pairs}  </contact>\n"
+        f"{_tendon_xml(p)}"
         f"  <actuator>\n{motors}  </actuator>\n"
         f"  <sensor>\n{pad_sensors}  </sensor>\n"
         f"{keyframe}"
