@@ -1,12 +1,15 @@
 # Thesis 4.2.2, second part: the object-motion trajectory executed against a purely elastic
 # environment acting at the object CoG, h_e = -K_e (x_o - x_r) (4.10), with
-# K_e = diag{5 N/mm, 5 N/mm, 0 N mm/rad} and rest pose x_r = [0, 60 mm, 0]. The world realises
-# (4.10) exactly as linear springs on the object's x, z and rotation joints.
-# NOTE: taken literally, x_r = [0, 60] mm against the start [0, 150] mm pulls the object down
-# with 5 N/mm * 90 mm = 450 N at t = 0, far beyond what 10 N grasp forces hold; the printed
-# rest pose (or its frame) is likely not what the simulation used. The literal values are kept;
-# override world.params.environment.rest (e.g. to the start pose [0, 0.15, 0]) to study a
-# spring that loads only as the object moves.
+# K_e = diag{5 N/mm, 5 N/mm, 0 N mm/rad} and rest pose x_r = [0, 60 mm, 0].
+# Read as a surface at the rest height that the object meets near the end of the (downward,
+# see ch4_object_motion.yaml) motion from [0, 150] to [50, 50] mm: the elastic force acts only
+# while the object is below y_r = 60 mm, so the impedance gives "limited interaction forces at
+# the expense of a position error" (4.2.2). Taken literally as a bilateral spring, x_r lies
+# 90 mm below the start and pulls 450 N at t = 0, far beyond what 10 N grasp forces hold (the
+# run diverges at 0.07 s; unilateral: false gives it). The surface is frictionless: K_e,x is
+# not applied (with it, anchored at x_r = 0, the 50 mm horizontal motion would meet 250 N).
+# Impedance prediction at rest (cases/ch4.py): K_e K_p / (K_e + K_p) (z_r - z_od) =
+# 833 N/m * 10 mm = 8.3 N, with a position error of 8.3 mm.
 world:
   name: planar
   object: ellipse
@@ -34,6 +37,7 @@ world:
       stiffness: [5000.0, 5000.0, 0.0]   # K_e: N/m, N/m, N m/rad
       damping: [0.0, 0.0, 0.0]           # purely elastic
       rest: [0.0, 0.06, 0.0]             # x_r: m, m, rad (4.10)
+      unilateral: true                   # a frictionless surface at z_r (worlds/planar.py)
 sim:
   timestep: 0.001
   iterations: 4
@@ -86,7 +90,18 @@ controller:
     # null space of J_p with K_q0 = 100 1/s (overdamped: 100^2 / 4 = 2500 > 400) keeps
     # them bounded (holding the optimal grasp: drift 0.45 mm over 0.5 s instead of divergence).
     K_q0: 100.0
-    null_stiffness: 400.0
+    # Per joint (joints 1-14 in the thesis's order; arms: 1, 2 and 8, 9), not in the thesis. With
+    # one K_qp = 400 for all, the internal motions settle at the least equally weighted change
+    # of posture, so the fingers make most of the 112 mm: finger 1's joint 5 reaches its 1.74
+    # rad limit and joint 4 goes straight at 2.8-3.2 s, the finger lets go and the run diverges
+    # (downward motion, CPU MuJoCo). Stiff fingers (2500 1/s^2, critically damped with K_q0 =
+    # 100) and soft arms (25) make the arms carry the object: arm joints move by up to 1 rad,
+    # finger joints by at most 0.66 rad (finger 1's distal joint), and the grasp holds 4 s.
+    null_stiffness: [25, 25, 2500, 2500, 2500, 2500, 2500, 25, 25, 2500, 2500, 2500, 2500, 2500]
+    # The joint-limit cost (3.44) of 3.2.4 (+-1.6 rad, k_j = 2, delta = 2.2) in the null space,
+    # k_nabla of (3.10): with the soft arms, arm 2's elbow (joint 9) otherwise runs into its
+    # 1.74 rad limit at 2 s; with it, joint 9 stays at or below 1.73 rad.
+    joint_limit_gain: 1000.0
     # w_t of the weighted pseudo-inverse G_W^dagger (2.70), "chosen according to the contact
     # model": the direct force law (4.6) tracks only normal forces, and with the plain
     # pseudo-inverse (w_t = 1) about 90 % of a horizontal object force lands in tangential
@@ -100,19 +115,27 @@ controller:
     # by up to 15 degrees (regrasp with the kinematic estimate, friction 0: normal-force error
     # 3.0 N, object drifting 5 mm; measured: 0.31 N, 0.78 mm).
     contact_points: measured
+    # The position error during the motion (peak 9.5-10 mm at the 84 mm/s peak velocity) is
+    # the direct force law (4.6) as printed: it damps the absolute fingertip velocity, so that
+    # moving at v takes a normal-force error K_d v / (K_pf k_fc) = 3.2 N per finger, which the
+    # object impedance balances with K_p times a lag. follow_object: planned feeds the planned
+    # motion forward (the fingers damp their velocity relative to the planned contact-point
+    # velocity, and get the planned acceleration) and tracks the motion within 0.3-2 mm, but
+    # at the end pose finger 1 (left hand, near the edge of its workspace) loses its force
+    # within 0.3-0.7 s after the motion stops, the object slides 5-8 mm in +x and the grasp is
+    # lost before 4 s (also with pad friction 0, or a pseudo-inverse damping of 0.01);
+    # following the measured object twist (follow_object: measured) removes the fingers'
+    # damping of the object and diverges at 2.5 s. Kept off: the grasp holds for 4 s.
+    follow_object: false
     trajectory:               # the task's motion, for the controller (4.2.2)
-      displacement: [0.05, 0.10, 0.0]
+      displacement: [0.05, -0.10, 0.0]   # downward, see ch4_object_motion.yaml
       t_start: 0.5
       t_end: 3.0
-# Not reproduced: this run diverges at 0.07 s. The printed rest pose x_r = [0, 60] mm lies
-# 90 mm below the object's start, so K_e pulls 450 N at t = 0, far beyond the 10 N grasp. And
-# as in ch4_object_motion (which diverges after 20-30 mm of the motion), the printed motion
-# leaves the workspace of this world's chains: see the note there.
 task:
   case: environment
   trajectory:                 # smooth (quintic) point-to-point motion of the object CoG
     start: [0.0, 0.15, 0.0]   # x, z (m), angle (rad)
-    displacement: [0.05, 0.10, 0.0]   # 50 mm horizontal, 100 mm vertical (4.2.2)
+    displacement: [0.05, -0.10, 0.0]  # 50 mm horizontal, 100 mm vertical, downward (4.2.2)
     t_start: 0.5              # s (not in the thesis)
     t_end: 3.0                # s (not in the thesis)
 output:

@@ -79,8 +79,8 @@ _PD_CONFIGS = [c if "ch4_" in os.path.basename(c) else pytest.param(c, marks=pyt
 @pytest.mark.parametrize("config", _PD_CONFIGS, ids=[os.path.basename(c) for c in CONFIGS])
 def test_every_config_runs_under_pd_hold_and_holds_its_grasp(tmp_path, config):
     """``--set controller=pd_hold`` works for every world; the grasp holds (object within
-    2 mm over 20 ms) except in ch4_environment, whose literal rest pose pulls the object with
-    450 N (see that config's note), beyond any grasp."""
+    2 mm over 20 ms), ch4_environment's too (its surface at the rest height lies below the
+    object's start, see that config's note)."""
     rc = _simulate(tmp_path, "--duration", "0.02", "--set", "controller=pd_hold", "--set",
                    "output.plots=false", config=config)
     assert rc == 0
@@ -89,8 +89,7 @@ def test_every_config_runs_under_pd_hold_and_holds_its_grasp(tmp_path, config):
     assert m["controller"] == "pd_hold"
     assert m["summary"]["n_diverged"] == 0
     assert all(np.all(np.isfinite(traj[k])) for k in ("q", "object_pos", "normal_force"))
-    if "environment" not in os.path.basename(config):
-        assert m["summary"]["object_drift_max_m"]["max"] < 2e-3
+    assert m["summary"]["object_drift_max_m"]["max"] < 2e-3
 
 
 def test_export_xml_writes_the_world_mjcf_with_its_grasp_keyframe(tmp_path):
