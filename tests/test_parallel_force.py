@@ -439,6 +439,104 @@ def test_theorem1_margins_and_penalty_have_finite_gradients_where_q22_is_zero():
     assert abs(pm - pp) < 1e-3 * max(1.0, abs(pm))
 
 
+# a near-singular 3-joint planar finger (rows x, z, theta_y) with the soft rotational rows of
+# 3.2 (K_P = 20, K_D = 0.2): the bounds' orders of magnitude of finger 1 at the case study's
+# initial grasp (operational_space_bounds)
+NEAR_SINGULAR = Theorem1Bounds(lambda_m=7e-4, lambda_M=190.0, k_c=4.6e6, k_n=0.0, Phi=0.01,
+                               rho=16.0, k=1000.0)
+SOFT_ROTATION = Theorem1Gains(K_P=jnp.array([2e5, 2e5, 20.0]),
+                              K_D=jnp.array([150.0, 150.0, 0.2]), k_F=12.5, k_I=10.0)
+
+
+def _sides_from_margins(g, b, delta):
+    """Both sides of the three corrected conditions from :func:`theorem1_conditions`'s margins
+    (the left sides written out here): P > 0, Q22 > 0 and (A.29) with q22 floored."""
+    kP, kD = float(jnp.min(jnp.asarray(g.K_P))), float(jnp.min(jnp.asarray(g.K_D)))
+    rho = float(b.rho)
+    lhs = np.array([rho * kD + kP, rho * kP, kD])
+    r = theorem1_conditions(g, b, q22_floor=rho * kP * delta / (1 + delta))
+    rhs = lhs - np.array([float(r.p_margin), float(r.q22), float(r.a29_margin)])
+    return lhs, rhs
+
+
+def test_theorem1_penalty_is_the_squared_log_violation_and_bounded_by_its_largest():
+    """penalty = sum_i max(0, log(1 + delta) + log(rhs_i / lhs_i))^2 <= 3 max(0, log(1 + delta)
+    + max_i log(rhs_i / lhs_i))^2, over gains and bounds spanning orders of magnitude."""
+    from armhand_jax.control.parallel_force import theorem1_sides
+
+    rng = np.random.default_rng(7)
+    cases = [(SOFT_ROTATION, NEAR_SINGULAR), (THESIS_12._replace(K_P=10.0), BOUNDS)]
+    for _ in range(40):
+        g = Theorem1Gains(K_P=10 ** rng.uniform(0, 6), K_D=10 ** rng.uniform(-1, 4),
+                          k_F=10 ** rng.uniform(-1, 2), k_I=10 ** rng.uniform(-1, 2))
+        lm = 10 ** rng.uniform(-4, 0)
+        b = Theorem1Bounds(lambda_m=lm, lambda_M=lm * 10 ** rng.uniform(0, 5),
+                           k_c=10 ** rng.uniform(-2, 6), k_n=rng.uniform(0, 5),
+                           Phi=10 ** rng.uniform(-3, -1), rho=10 ** rng.uniform(-2, 2),
+                           k=10 ** rng.uniform(2, 4))
+        cases.append((g, b))
+    for delta in (0.05, 0.2):
+        for g, b in cases:
+            lhs, rhs = _sides_from_margins(g, b, delta)
+            l2, r2 = (np.asarray(x, float) for x in theorem1_sides(g, b, delta))
+            np.testing.assert_allclose(l2, lhs, rtol=1e-5)
+            np.testing.assert_allclose(r2, rhs, rtol=1e-4)
+            v = np.log(rhs / lhs)
+            want = np.sum(np.maximum(np.log1p(delta) + v, 0.0) ** 2)
+            pen = float(theorem1_penalty(g, b, delta))
+            np.testing.assert_allclose(pen, want, rtol=1e-4, atol=1e-6)
+            assert pen <= 3 * max(0.0, np.log1p(delta) + v.max()) ** 2 * (1 + 1e-5) + 1e-9
+    # the case study's scale: finite and of the order of the squared log-violations (the
+    # (A.29) margin itself is about -1e6 N s/m against lambda_m(K_D) = 0.2)
+    r = theorem1_conditions(SOFT_ROTATION, NEAR_SINGULAR)
+    assert float(r.a29_margin) < -1e5
+    lhs, rhs = _sides_from_margins(SOFT_ROTATION, NEAR_SINGULAR, 0.05)
+    assert float(theorem1_penalty(SOFT_ROTATION, NEAR_SINGULAR)) <= 3 * (
+        np.log1p(0.05) + np.log(rhs / lhs).max()) ** 2 * (1 + 1e-5)
+
+
+def test_gains_a_factor_ten_short_of_a29_cost_the_squared_log_of_ten():
+    """Only (A.29) failing, by K_D a factor 10 below its right side: the penalty is
+    (log 1.05 + log 10)^2 whatever the size of the gains (here 2e5 and about 1e3)."""
+    from armhand_jax.control.parallel_force import theorem1_sides
+
+    lhs, rhs = theorem1_sides(THESIS_12, BOUNDS)
+    g = THESIS_12._replace(K_D=float(rhs[2]) / 10)
+    lhs, rhs = (np.asarray(x) for x in theorem1_sides(g, BOUNDS))
+    assert np.all(lhs[:2] / rhs[:2] > 1.05)  # P > 0 and Q22 > 0 still hold with margin
+    np.testing.assert_allclose(lhs[2] / rhs[2], 0.1, rtol=1e-5)
+    np.testing.assert_allclose(float(theorem1_penalty(g, BOUNDS)),
+                               (np.log(1.05) + np.log(10.0)) ** 2, rtol=1e-5)
+
+
+def test_theorem1_penalty_gradient_matches_finite_differences_and_points_into_the_set():
+    """Gradient in log-gain coordinates against central differences, at gains outside the set
+    on both sides of the q22 floor (Q22 < 0 and Q22 > 0) and at the case study's scale; raising
+    K_P, K_D and lowering k_I reduces the penalty."""
+
+    def pen(lg, b):
+        return theorem1_penalty(Theorem1Gains(K_P=jnp.exp(lg[0]), K_D=jnp.exp(lg[1]),
+                                              k_F=jnp.exp(lg[2]), k_I=jnp.exp(lg[3])), b)
+
+    grad = jax.jit(jax.grad(pen))
+    points = [((10.0, 5.0, 1.25, 10.0), BOUNDS),            # q22 < 0: floored
+              ((3000.0, 5.0, 1.25, 10.0), BOUNDS),          # q22 > 0, (A.29) fails
+              ((2e5, 0.2, 12.5, 10.0), NEAR_SINGULAR._replace(rho=1.0))]
+    for x, b in points:
+        lg = jnp.log(jnp.asarray(x, jnp.float64 if jax.config.jax_enable_x64 else float))
+        g = np.asarray(grad(lg, b))
+        assert np.all(np.isfinite(g))
+        h = 1e-3
+        fd = np.array([(float(pen(lg + h * e, b)) - float(pen(lg - h * e, b))) / (2 * h)
+                       for e in np.eye(4)])
+        np.testing.assert_allclose(g, fd, rtol=2e-2, atol=1e-3 * np.abs(fd).max())
+        assert g[0] <= 0 and g[1] < 0 and g[3] >= 0
+    # a zero damping gain (a side at 0) keeps value and gradient finite
+    z = jax.grad(lambda kd: theorem1_penalty(THESIS_12._replace(K_D=kd), BOUNDS))(0.0)
+    assert np.isfinite(float(z))
+    assert np.isfinite(float(theorem1_penalty(THESIS_12._replace(K_D=0.0), BOUNDS)))
+
+
 def test_theorem1_penalty_over_rho_is_zero_when_some_candidate_rho_works():
     g12 = THESIS_12._replace(k_F=12.5)  # fails at rho = 1, holds at rho = 10 (test above)
     assert float(theorem1_penalty(g12, BOUNDS._replace(rho=1.0))) > 0.0

@@ -7,8 +7,10 @@ Pure functions of plain arrays for one finger (``vmap`` over fingers and worlds)
   ``u = K_P dx - K_D xdot + f_d n + k_F df_n n + k_I (int df_n) n``;
 - :func:`finger_torques`: ``tau = J^T u + g(q)`` (3.21)/(3.23);
 - :func:`theorem1_conditions`: whether tuned gains satisfy (A.20) and (A.29), with margins;
-- :func:`theorem1_penalty`: a smooth penalty, zero inside the proven set, for a tuning loss;
-  :func:`theorem1_penalty_over_rho` with the proof's free constant rho chosen from candidates.
+- :func:`theorem1_sides`: the two sides of each condition, ``lhs > rhs``;
+- :func:`theorem1_penalty`: a smooth penalty on the log-ratios of those sides, zero inside the
+  proven set, for a tuning loss; :func:`theorem1_penalty_over_rho` with the proof's free
+  constant rho chosen from candidates.
 
 Conventions: the operational space has dimension d (6 in 3D, 3 for planar worlds); ``n`` is the
 (d,) unit vector ``[n_hat; 0]`` of (3.28) along which the finger pushes on the object, and the
@@ -132,6 +134,11 @@ class Theorem1Result(NamedTuple):
     holds_corrected: Array
 
 
+def _check_rho(rho) -> None:
+    if not isinstance(rho, jax.core.Tracer) and float(np.min(np.asarray(rho))) <= 0:
+        raise InputError(f"rho must be positive, got {rho}")
+
+
 def _lambda_min(K: Array) -> Array:
     K = jnp.asarray(K, dtype=float)
     if K.ndim == 2:
@@ -146,11 +153,10 @@ def theorem1_conditions(gains: Theorem1Gains, bounds: Theorem1Bounds,
     All inputs may be traced: the margins are differentiable, so a tuner can penalise them.
     ``q22_floor`` (None: off) evaluates phi of (A.30) with ``max(q22, q22_floor)``, which
     makes ``a29_margin`` continuous where q22 crosses 0 (phi = q12^2 / q22 jumps from being
-    dropped to +inf there); used by :func:`theorem1_penalty`.
+    dropped to +inf there).
     """
     b = bounds
-    if not isinstance(b.rho, jax.core.Tracer) and float(np.min(np.asarray(b.rho))) <= 0:
-        raise InputError(f"rho must be positive, got {b.rho}")
+    _check_rho(b.rho)
     kP = _lambda_min(gains.K_P)
     kD = _lambda_min(gains.K_D)
     kF, kI = jnp.asarray(gains.k_F, float), jnp.asarray(gains.k_I, float)
@@ -178,26 +184,78 @@ def theorem1_conditions(gains: Theorem1Gains, bounds: Theorem1Bounds,
     )
 
 
+THEOREM1_CONDITIONS = ("p_positive", "q22_positive", "a29")
+"""Names of the three conditions of :func:`theorem1_sides`, in order: P > 0 (the corrected
+(A.20) of :class:`Theorem1Result`), Q's second diagonal entry positive (A.28), and (A.29)."""
+
+_LOG_FLOOR = 1e-30  # sides at or below this are clamped before the log (value and gradient finite)
+
+
+def _safe_log(x: Array) -> Array:
+    """``log(max(x, 1e-30))`` with a finite gradient (0 below the floor)."""
+    return jnp.log(jnp.where(x > _LOG_FLOOR, x, _LOG_FLOOR))
+
+
+def theorem1_sides(gains: Theorem1Gains, bounds: Theorem1Bounds, delta=0.05
+                   ) -> tuple[Array, Array]:
+    """``(lhs, rhs)``, each (3,), of the corrected conditions of Theorem 1 written as
+    ``lhs_i > rhs_i`` with both sides positive (for positive gains and bounds), in the order
+    of :data:`THEOREM1_CONDITIONS`:
+
+    - P > 0 (A.19), corrected (A.20): ``rho lambda_m(K_D) + lambda_m(K_P)`` against
+      ``rho^2 lambda_M + k_I k / rho``;
+    - Q_22 > 0 (A.28): ``rho lambda_m(K_P)`` against ``k_I k (1 + Phi k_n)``;
+    - (A.29): ``lambda_m(K_D)`` against ``rho lambda_M + rho k_c Phi + phi / 4`` with phi of
+      (A.30) evaluated with Q_22 floored at ``rho lambda_m(K_P) max(delta / (1 + delta),
+      1e-6)``: the floor is inactive wherever the Q_22 condition holds with ratio
+      ``1 + delta`` (then ``Q_22 >= lhs_2 delta / (1 + delta)``), and it keeps phi finite and
+      continuous where Q_22 crosses 0 (where (A.29) alone says nothing, see
+      :class:`Theorem1Result`).
+
+    ``lhs_i / rhs_i`` is the factor by which condition i holds (> 1) or fails (< 1). Inputs may
+    be traced."""
+    b = bounds
+    _check_rho(b.rho)
+    kP = _lambda_min(gains.K_P)
+    kD = _lambda_min(gains.K_D)
+    kF, kI = jnp.asarray(gains.k_F, float), jnp.asarray(gains.k_I, float)
+    rho, k = jnp.asarray(b.rho, float), jnp.asarray(b.k, float)
+    lhs_p, rhs_p = rho * kD + kP, rho**2 * b.lambda_M + kI * k / rho
+    lhs_q, rhs_q = rho * kP, kI * k * (1 + b.Phi * b.k_n)
+    ratio = jnp.maximum(jnp.asarray(delta, float) / (1 + jnp.asarray(delta, float)), 1e-6)
+    q22 = jnp.maximum(lhs_q - rhs_q, ratio * lhs_q)
+    q22 = jnp.where(q22 > _LOG_FLOOR, q22, _LOG_FLOOR)  # lhs_q <= 0: phi stays finite
+    q12x2 = k * (1 + kF) + 2 * kI * k / rho * b.k_n * b.Phi
+    lhs_a, rhs_a = kD, rho * b.lambda_M + rho * b.k_c * b.Phi + q12x2**2 / (4 * q22)
+    lhs = jnp.stack([jnp.asarray(x, float) for x in (lhs_p, lhs_q, lhs_a)])
+    rhs = jnp.stack([jnp.asarray(x, float) for x in (rhs_p, rhs_q, rhs_a)])
+    return lhs, rhs
+
+
 def theorem1_penalty(gains: Theorem1Gains, bounds: Theorem1Bounds, delta=0.05) -> Array:
     """A penalty that keeps tuned gains inside the set where Theorem 1 is proven.
 
-    ``sum_i relu(delta - r_i)^2`` over the relative margins of the corrected conditions of
-    :class:`Theorem1Result` (``holds_corrected``): the P > 0 condition
-    ``r_1 = p_margin / (rho lambda_m(K_D) + lambda_m(K_P))``, (A.29)
-    ``r_2 = a29_margin / lambda_m(K_D)``, and Q's second diagonal entry (A.28)
-    ``r_3 = q22 / (rho lambda_m(K_P))``. It is zero where every condition holds with relative
-    margin ``delta``, positive and continuously differentiable elsewhere, and its gradient
-    points into the set, so adding ``weight * theorem1_penalty`` to a tuning loss keeps the
-    gains where the proof applies. (A.29) is evaluated with q22 floored at
-    ``delta rho lambda_m(K_P)``, so the penalty is continuous where q22 crosses 0. Inputs may
-    be traced. Scalar, dimensionless.
+    With ``(lhs_i, rhs_i)`` the sides of the corrected conditions (:func:`theorem1_sides`: P > 0,
+    Q_22 > 0, (A.29)) and ``v_i = log(rhs_i / lhs_i)`` the log-violation of condition i (> 0
+    where it fails),
+
+        ``penalty = sum_i max(0, log(1 + delta) + v_i)^2``,
+
+    zero exactly where every condition holds with ratio ``lhs_i / rhs_i >= 1 + delta``. Being a
+    function of log-ratios, it is bounded by the violation's order of magnitude rather than its
+    size: ``penalty <= 3 max(0, log(1 + delta) + max_i v_i)^2``, so gains a factor 10 short of a
+    condition cost about ``(log 10)^2 = 5.3`` however large the gains and the model bounds are
+    (a margin divided by a gain is not: for the soft rotational rows of 3.2,
+    lambda_m(K_D) = 0.2, and near-singular fingers make the (A.29) margin 1e6 N s/m). In
+    log-gain coordinates its gradient is
+    ``2 max(0, log(1 + delta) + v_i)`` times ``-d log(lhs_i / rhs_i)``: it grows linearly, not
+    quadratically, with the log-violation and points into the set (it raises K_P, K_D and
+    lowers k_F, k_I). Sides at or below 1e-30 (non-positive gains) are clamped before the log,
+    so value and gradient stay finite. Scalar, dimensionless; inputs may be traced.
     """
-    kP = _lambda_min(gains.K_P)
-    kD = _lambda_min(gains.K_D)
-    rho = jnp.asarray(bounds.rho, float)
-    r = theorem1_conditions(gains, bounds, q22_floor=delta * rho * kP)
-    rel = jnp.stack([r.p_margin / (rho * kD + kP), r.a29_margin / kD, r.q22 / (rho * kP)])
-    return jnp.sum(jnp.square(jnp.maximum(delta - rel, 0.0)))
+    lhs, rhs = theorem1_sides(gains, bounds, delta)
+    v = _safe_log(rhs) - _safe_log(lhs)
+    return jnp.sum(jnp.square(jnp.maximum(jnp.log1p(jnp.asarray(delta, float)) + v, 0.0)))
 
 
 def _candidate_rhos(rhos) -> Array:
