@@ -53,6 +53,7 @@ from armhand_jax.spatial import (
     axis_angle_to_quat,
     block_rotation,
     mat_to_quat,
+    quat_conj,
     quat_mul,
     quat_to_mat,
     safe_norm,
@@ -310,13 +311,17 @@ class HandState(NamedTuple):
 
 
 class ArmOut(NamedTuple):
-    """Held output of the arm stage: joint references q_r, qd_r, qdd_r, each (n,), and the
-    outward contact normals n_palm (N, 3) in palm coordinates."""
+    """Held output of the arm stage: joint references q_r, qd_r, qdd_r, each (n,), the
+    outward contact normals n_palm (N, 3) in palm coordinates, and the planned object pose
+    p_od (3,), quat_od (4,) [w, x, y, z] (world frame): the object rigid in the planned wrist
+    pose (p_d, Q_d) as it sat in the palm at init."""
 
     q_r: Array
     qd_r: Array
     qdd_r: Array
     n_palm: Array
+    p_od: Array
+    quat_od: Array
 
 
 class ArmState(NamedTuple):
@@ -326,7 +331,9 @@ class ArmState(NamedTuple):
     (arm joints, then one coordinate per coupled finger or its joints); q_init: (n,) joints at
     init; r_s, n_palm: (N, 3) rest contact points and outward normals in palm coordinates;
     seg_p0, seg_q0, seg_p1, seg_q1: (S, 3)/(S, 4) start and end poses of the S trajectory
-    segments; vdot_r: (6,) the last reference acceleration of the wrist.
+    segments; vdot_r: (6,) the last reference acceleration of the wrist; r_o (3,), quat_o
+    (4,): the measured object pose at init relative to the palm (palm coordinates,
+    Q_a^-1 Q_o), which places the planned object pose on the planned wrist pose.
     """
 
     ref: WristReference
@@ -339,6 +346,8 @@ class ArmState(NamedTuple):
     seg_p1: Array
     seg_q1: Array
     vdot_r: Array
+    r_o: Array
+    quat_o: Array
 
 
 class ArmParams(NamedTuple):
@@ -431,6 +440,14 @@ def wrist_impedance_controller(system, world=None, *, arm=0, arm_period: float =
       ``(controller, params)``: params ``{"hand": PlannerGains, "arm": ArmParams, "joint":
       JointParams}`` of raw gains, each gain = ``softplus(raw)`` (:func:`~armhand_jax.control.
       base.positive`).
+
+    Info: the stages' own under ``"hand"`` (100 Hz; zeros between its updates) and ``"arm"``,
+    and every base period ``joint_error`` (n,) = q_r - q, ``f_nd`` (N,) the self-balancing
+    set points of the normal forces, ``p_od`` (3,), ``quat_od`` (4,) the planned object pose
+    (the object rigid in the planned wrist pose (p_d, Q_d) as it sat in the palm at init;
+    world frame), ``object_position_error`` (3,) = p_od - p_o and
+    ``object_orientation_error`` () the angle (rad) of Q_od Q_o^-1, the object pose error of
+    (5.9) against the measured object pose.
     """
     from armhand_jax import dynamics, kinematics
     from armhand_jax.control import base
@@ -641,9 +658,11 @@ def wrist_impedance_controller(system, world=None, *, arm=0, arm_period: float =
             clik=clik2.ClikState(q=jnp.zeros(n_red, dtype), qd=jnp.zeros(n_red, dtype)),
             q_init=obs.q, r_s=(tips - p_a) @ R_a, n_palm=n_w @ R_a,
             seg_p0=jnp.stack(p0s), seg_q0=jnp.stack(q0s), seg_p1=jnp.stack(p1s),
-            seg_q1=jnp.stack(q1s), vdot_r=z6)
+            seg_q1=jnp.stack(q1s), vdot_r=z6, r_o=(obs.object_pos - p_a) @ R_a,
+            quat_o=quat_mul(quat_conj(quat_a), obs.object_quat))
         zn = jnp.zeros(n, dtype)
-        return state, ArmOut(q_r=obs.q, qd_r=zn, qdd_r=zn, n_palm=state.n_palm)
+        return state, ArmOut(q_r=obs.q, qd_r=zn, qdd_r=zn, n_palm=state.n_palm,
+                             p_od=obs.object_pos, quat_od=obs.object_quat)
 
     def arm_step(params, state, obs, t, held):
         imp = ImpedanceGains(*(base.positive(x) for x in params.impedance))
@@ -693,8 +712,11 @@ def wrist_impedance_controller(system, world=None, *, arm=0, arm_period: float =
         xi_dd = clik2.clik2_redundant_accel(J, J_dot, state.clik.qd, v_r, a_r, e_p, K_v, K, k_s,
                                             clik_damping)
         xi = clik2.clik_integrate(state.clik, xi_dd, dt_arm)
+        # the planned object pose: the object rigid in the planned wrist pose, as at init
         out = ArmOut(q_r=state.q_init + Tj @ xi.q, qd_r=Tj @ xi.qd, qdd_r=Tj @ xi_dd,
-                     n_palm=state.n_palm)
+                     n_palm=state.n_palm,
+                     p_od=target.p + quat_to_mat(target.quat) @ state.r_o,
+                     quat_od=quat_mul(target.quat, state.quat_o))
         # q_e: the joints whose kinematics e_p compares with this period's reference; q_r:
         # the commanded joints, one integration step on (the case evaluator's Fig. 5.6)
         info = {"clik_error": e_p, "h": h, "h_a": h_a, "h_comp": h_comp,
@@ -712,6 +734,15 @@ def wrist_impedance_controller(system, world=None, *, arm=0, arm_period: float =
         # static torque J^T f of the desired squeeze when ``force_feedforward``.
         kp, kd = base.positive(params["joint"].kp), base.positive(params["joint"].kd)
         out = held["arm"]
+        # every base period (the stage infos of the 100 Hz hand are zeros between its
+        # updates): the set points f_nd (N,) and the object pose error (5.9) against the
+        # planned object pose, world frame -- position p_od - p_o (3,) and the angle () of
+        # Q_od Q_o^-1 -- for logs and tuning losses (armhand_jax.tune.task)
+        dq = quat_mul(out.quat_od, quat_conj(obs.object_quat))
+        track = {"f_nd": held["hand"].f_nd, "p_od": out.p_od, "quat_od": out.quat_od,
+                 "object_position_error": out.p_od - obs.object_pos,
+                 "object_orientation_error": 2.0 * jnp.arctan2(safe_norm(dq[1:]),
+                                                               jnp.abs(dq[0]))}
         arm_j = jnp.asarray(is_arm, obs.q.dtype)
         e, ed = out.q_r - obs.q, out.qd_r - obs.qd
         jd = dynamics.joint_dynamics(system, obs.q, obs.qd)
@@ -725,8 +756,8 @@ def wrist_impedance_controller(system, world=None, *, arm=0, arm_period: float =
             tau = tau + fingers_j * jnp.einsum("jkn,jk->n", kin.tip_jac[idx][:, :3, :], f)
         if A_act is not None:
             return base.command(system, ctrl=jnp.asarray(A_act, tau.dtype) @ tau,
-                                dtype=tau.dtype), {"joint_error": e}
-        return base.command(system, tau=tau), {"joint_error": e}
+                                dtype=tau.dtype), {"joint_error": e, **track}
+        return base.command(system, tau=tau), {"joint_error": e, **track}
 
     stages = [base.Stage("hand", dt_hand, hand_init, hand_step),
               base.Stage("arm", dt_arm, arm_init, arm_step)]
