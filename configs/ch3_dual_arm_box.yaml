@@ -89,3 +89,49 @@ output:
   dir: runs/ch3_dual_arm_box
   log_every: 10         # a record every 1 ms
   plots: true
+tune:
+  # Gradient tuning of the parallel force/pose law (3.21): `armhand tune` / `armhand validate`
+  # (armhand_jax.tune). The gains are held as logs (value = exp(raw)), so adam moves them by
+  # factors. K_P, K_D: the operational rows [x, y, z, rx, ry, rz], shared by the four fingers
+  # (a planar finger uses x, z and, with 3 joints, ry); k_F, k_I: one per finger.
+  # Not tuned: the planner's K_o, k_t, k_grad, the supervisor's C-bar, C-underbar, mu
+  # ((3.12), (3.16), (3.17)) and the dead zones of (3.38), (3.42) are leaves of the params
+  # (planner.*), but the plan (3.20) is computed once and played back (plan_dt, duration
+  # above): they cannot change a rollout, and `armhand tune` refuses them (set plan_dt and
+  # duration to null to run the planner inside the loop, at 10 kHz).
+  params: [gains.K_P, gains.K_D, gains.k_F, gains.k_I]
+  start_scale: 1.0
+  worlds: 1             # no randomize section: every world is the nominal plant
+  # a CPU smoke size: 200 steps of 0.1 ms; on 2 CPU cores the gradient compiles in 4 to 9 min
+  # (the latter on a busy machine), then 0.4 to 1.5 s per iteration
+  duration: 0.02
+  iterations: 3
+  learning_rate: 0.05   # adam on the log gains: at most about 5 % per iteration
+  clip: 1.0
+  checkpoint_every: 1
+  seed: 0
+  validate_worlds: 1
+  temperature: null     # the relaxed switches are the planner's, not in the rollout (above)
+  loss:                 # per-world loss = sum of weight * (mean error^2 / scale^2)
+    # no object feedback in 3.2: the controller's info has no plant object pose error
+    position: {weight: 0.0}
+    orientation: {weight: 0.0}
+    # f_d - f_n of (3.21), N: about 11 at the configured gains over the first 20 ms
+    force: {weight: 1.0, scale: 0.1}
+    # dx_j of (3.21), the planned fingertip pose relative to the palm minus the measured one,
+    # all six rows (m and rad, so the angle rows dominate, including the angle a 2-joint
+    # finger cannot control): about 11 at the configured gains over the first 20 ms
+    finger_pose: {weight: 1.0, scale: 0.01}
+    # |tau|^2 over the 14 joints, N m: about 35, so 0.35 with this weight
+    effort: {weight: 0.01, scale: 1.0}
+    grasp_cost: {weight: 0.0}   # chapter 4's U (4.8), absent here
+    joint: {weight: 0.0}        # joint-space controllers only
+  # Theorem 1 (A.19)-(A.30) as a params-only term (armhand_jax.control.parallel_force.
+  # theorem1_penalty): per finger, the sum over its three conditions (P > 0, Q22 > 0, (A.29))
+  # of max(0, log(1 + delta) + log(rhs / lhs))^2 at the best rho of rhos (null: 1e-3..1e4),
+  # with the model bounds of the finger at the initial grasp; Phi: domain radius (A.22),
+  # k_n = 0: flat box faces (3.27). At the configured gains it is about 550: fingers 2 and 4
+  # satisfy Theorem 1, the 3-joint fingers 1 and 3, near-singular at the initial grasp, fail
+  # (A.29) by factors of about 2e7 and 2e5; the weight 0.02 makes it about 11, the size of the
+  # force and pose terms.
+  theorem1: {weight: 0.02, Phi: 0.01, k_n: 0.0, delta: 0.05, rhos: null}

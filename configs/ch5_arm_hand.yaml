@@ -67,3 +67,44 @@ output:
   dir: runs/ch5_arm_hand
   log_every: 10
   plots: true
+tune:                   # armhand tune / armhand validate (armhand_jax.tune): what a good run is
+  # The gains of the two loops of Fig. 5.1 (the thesis prints none): the normal-projected hand
+  # planner (5.1)/(5.8) per finger -- M_df (hand.M), K_df (hand.K_d), K_pf (hand.K_p), C_f,
+  # C_I -- and the wrist impedance filter (5.2) -- M_d, K_d (6,), K_p, K_o (3,). The CLIK (5.7)
+  # and the joint tracking gains keep their defaults. The controller stores softplus^-1 of
+  # its gains; the tuner works on their logs (start_scale multiplies every gain, an adam step
+  # is a relative change; armhand_jax.tune.task).
+  params: [hand.M, hand.K_d, hand.K_p, hand.C_f, hand.C_I,
+           arm.impedance.M_d, arm.impedance.K_d, arm.impedance.K_p, arm.impedance.K_o]
+  # The rollouts start at t = 0, in the grasp phase of 5.2.1 (motion from 24 s, push 25-31 s):
+  # the short horizons a gradient affords see the grasp settle -- the fingers' force transient
+  # after release of the initial grasp and the object settling in the hand -- where the
+  # impedance gains act only through the residual of the static compensation (5.3). To tune
+  # against the push as well, move it into the window, e.g. --set world.params.human.t_start=0
+  # --set world.params.human.t_end=0.2 --set world.params.human.lobes=1.
+  duration: 0.3         # s: the force transient of the grasp settles in about 0.1 s
+  worlds: 1             # no randomization and no noise in 5.2: every world would be the same
+  validate_worlds: 1    # plant; for a batch enable `randomize` (e.g. object_mass: 0.2)
+  iterations: 50
+  learning_rate: 0.05   # adam on the log-gains: at most about 5 % per step and gain
+  clip: 1.0
+  start_scale: 1.0
+  loss:                 # per-world loss = sum of weight * mean(error^2) / scale^2
+    position: {weight: 1.0, scale: 1.0e-3}      # object pose error (5.9), Fig. 5.7: p_od - p_o
+                                                # against the object rigid in the planned
+                                                # wrist pose as at t = 0; 1 mm counts 1 (the
+                                                # default gains let it settle by ~0.6 mm)
+    orientation: {weight: 1.0, scale: 5.0e-3}   # angle of Q_od Q_o^-1, rad; 5 mrad ~ 0.5 mm
+                                                # at the 0.1 m scale of the object
+    internal_force: {weight: 1.0, scale: 0.25}  # Fig. 5.3: the pads' k dl against the self-
+                                                # balancing set points f_nd of (5.1) (5, 5,
+                                                # 10 N), N; 0.25 N = 5 % of the 5 N set point
+    force: {weight: 0.0}                        # (the controller reports no measured
+                                                # normal_force_error: internal_force instead)
+    effort: {weight: 0.0}                       # tau is zero: the command goes to the motors
+    actuator_effort: {weight: 1.0e-3, scale: 10.0}  # mean |ctrl|^2 / (10 N m)^2 of the WAM's
+                                                # motors (gear 1); ~4.5 at rest, mostly the
+                                                # holding torques: a light regulariser
+  # No constraint margins: the chapter 5 controller reports none (no friction-cone or joint-
+  # limit margins; tune.theorem1 is the chapter 3 law's). A finger losing contact shows as an
+  # internal-force error of its whole set point.

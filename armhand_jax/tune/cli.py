@@ -106,7 +106,9 @@ def _tune(args) -> int:
         pj = json.load(f)
     pj.update({"config": os.path.abspath(args.config), "overrides": list(args.overrides),
                "controller": task.setup.controller.name, "tuned": list(task.names),
-               "representation": "the controller's own params (object_impedance: log gains)",
+               "representation": "log gains" + (
+                   " (the controller's params are softplus^-1(exp(value)))"
+                   if task.representation == "softplus" else " (the controller's own params)"),
                "params": params_to_json(res.params),
                "params_initial": params_to_json(task.start), "settings": s})
     with open(os.path.join(out, "params.json"), "w") as f:
@@ -161,8 +163,9 @@ def _metrics(losses, diverged, terms, log) -> dict:
         e = np.linalg.norm(np.asarray(info["object_position_error"]), axis=-1)
         out["object_position_error_max_m"] = float(e.max())
         out["object_position_error_rms_m"] = float(np.sqrt(np.mean(e ** 2)))
-    if "normal_force_error" in info:
-        e = np.abs(np.asarray(info["normal_force_error"]))
+    if "normal_force_error" in info or "f_nd" in info:  # f_nd: against the plant's k dl
+        e = np.abs(np.asarray(info["normal_force_error"]) if "normal_force_error" in info
+                   else np.asarray(info["f_nd"]) - np.asarray(log.normal_force))
         k = max(1, e.shape[1] // 10)
         out["normal_force_error_final_N"] = float(e[:, -k:].mean(axis=1).max())
     if "grasp_cost" in info:
@@ -248,10 +251,9 @@ def _validate(args) -> int:
 
 
 def _plot(report, path):
-    import matplotlib
+    from armhand_jax.plotting import pyplot
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     engines = list(report["engines"])
     fig, ax = plt.subplots(figsize=(5, 3.2))

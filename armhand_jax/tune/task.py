@@ -24,21 +24,40 @@ The ``tune`` section of a config (all keys optional; defaults in :data:`TUNE_DEF
         effort: {weight: 1.0e-3, scale: 1.0}      # mean |tau|^2 / scale^2          (N m)
         joint: {weight: 0.0, scale: 1.0e-2}       # mean |q_ref - q|^2 / scale^2    (rad)
         finger_pose: {weight: 1.0, scale: 1.0e-3} # mean |dx_j|^2 / scale^2 (parallel_force)
+        internal_force: {weight: 1.0, scale: 0.1} # mean (f_nd - k dl)^2 / scale^2       (N)
+        actuator_effort: {weight: 0.0, scale: 1.0} # mean |ctrl|^2 / scale^2 (motor units)
       theorem1: null          # parallel_force: {weight: 1.0, Phi: 0.01, k_n: 0.0, delta: 0.05,
                               # rhos: null} adds weight * sum over fingers of Theorem 1's
-                              # penalty (armhand_jax.control.parallel_force), a params-only term
+                              # penalty (armhand_jax.control.parallel_force), a params-only term:
+                              # per failing condition about log(factor by which it fails)^2
 
 The terms are read from the controller's ``info`` in the rollout log
 (``object_position_error``, ``object_orientation_error``, ``normal_force_error`` (or
 ``force_error``), ``grasp_cost``, ``joint_error`` of the joint-space controllers and
-``finger_pose_error`` of ``parallel_force``) and the log's ``tau``; a
+``finger_pose_error`` of ``parallel_force``) and the log's ``tau``; ``internal_force``
+compares the controller's normal-force set points ``f_nd`` (N,) (``wrist_impedance``: the
+self-balancing internal forces of (5.1)) with the plant's pad forces k dl of the log
+(``normal_force``, truth, not the 40 Hz held measurement), and ``actuator_effort`` reads the
+log's ``ctrl`` (controllers that command through the world's motors, such as
+``wrist_impedance`` on the WAM, whose ``tau`` is zero). A
 term whose info is absent is skipped, and a weight of 0 switches a term off. The loss of a
 batch is the mean over the worlds that did not diverge (double-``where``), so a diverged world
 reaches neither the loss nor its gradient; the number of diverged worlds is reported.
 
-The controller's params are its own unconstrained representation (for ``object_impedance``,
-the logs of the gains), so the optimiser works on them directly (transform ``identity``);
-``start_scale`` adds ``log(start_scale)`` to each tuned leaf (log-gain controllers).
+The optimiser works on the logs of the tuned gains (transform ``identity``), whatever the
+controller's own representation (:data:`PARAM_REPRESENTATION`): for a log-gain controller
+(``object_impedance``, ``parallel_force``) they are its params; for a softplus controller
+(``wrist_impedance``, ``pd_hold``: param = softplus^-1(gain)) :meth:`TuneTask.full_params` maps
+a log-gain u to the param softplus^-1(exp(u)). ``start_scale`` adds ``log(start_scale)`` to
+each tuned log-gain, so it multiplies every tuned gain by ``start_scale`` in both cases (added to
+a softplus param it would shift a gain of 400 by 0.7, not halve it), and an adam step is a
+relative change of every gain. ``params.json`` holds these log-gains.
+
+``parallel_force`` playing back a precomputed plan (``controller.params.plan_dt`` and
+``duration`` both set, the 3.2 config) never runs its planner inside the rollout, so the
+planner's params (``planner.*``: K_o, task gains, k_grad, the supervisor's thresholds and rate)
+and a ``tune.temperature`` (the relaxed switches live in the planner) cannot change the loss:
+naming them is refused, and the default ``tune.params`` leaves them out.
 """
 
 from __future__ import annotations
@@ -57,7 +76,12 @@ from armhand_jax.config import _plain
 from armhand_jax.errors import ConfigError, closest_first
 
 LOSS_TERMS = ("position", "orientation", "force", "grasp_cost", "effort", "joint",
-              "finger_pose")
+              "finger_pose", "internal_force", "actuator_effort")
+
+#: How a controller's factory stores its positive gains: ``"softplus"`` (param =
+#: softplus^-1(gain), :func:`armhand_jax.control.base.raw_positive`); a controller not listed
+#: stores their logs (``object_impedance``, ``parallel_force``). See the module notes.
+PARAM_REPRESENTATION = {"wrist_impedance": "softplus", "pd_hold": "softplus"}
 
 TUNE_DEFAULTS: dict = {
     "params": None,
@@ -79,6 +103,8 @@ TUNE_DEFAULTS: dict = {
         "effort": {"weight": 1e-3, "scale": 1.0},
         "joint": {"weight": 0.0, "scale": 1e-2},
         "finger_pose": {"weight": 1.0, "scale": 1e-3},
+        "internal_force": {"weight": 1.0, "scale": 0.1},
+        "actuator_effort": {"weight": 0.0, "scale": 1.0},
     },
     "theorem1": None,         # {weight, Phi, k_n, delta, rhos}: parallel_force only
 }
@@ -200,6 +226,18 @@ def _is_inexact(v) -> bool:
         return False
 
 
+def _softplus_param_of_log(u):
+    """softplus^-1(exp(u)) of log-gains ``u`` (any shape), stable for small and large gains
+    (the inverse of :func:`armhand_jax.control.base.positive` at exp(u))."""
+    v = jnp.exp(u)
+    return v + jnp.log(-jnp.expm1(-v))
+
+
+def _log_of_softplus_param(raw):
+    """log(softplus(raw)): the log-gain of a softplus param."""
+    return jnp.log(jax.nn.softplus(jnp.asarray(raw)))
+
+
 def per_world_loss(log, loss_cfg: Mapping) -> tuple[jax.Array, dict]:
     """Loss of one world from its :class:`~armhand_jax.sim.rollout.Log` (records first).
 
@@ -231,9 +269,20 @@ def per_world_loss(log, loss_cfg: Mapping) -> tuple[jax.Array, dict]:
         e = info["finger_pose_error"]
         terms["finger_pose"] = jnp.mean(jnp.sum(e * e, axis=-1)) / lc["finger_pose"][
             "scale"] ** 2
+    if w("internal_force") and "f_nd" in info:
+        # set points (T, N) against the plant's pad forces k dl (T, N) of the log
+        f_nd = info["f_nd"]
+        if f_nd.shape != log.normal_force.shape:
+            raise ConfigError(f"tune.loss.internal_force: the controller's f_nd {f_nd.shape} "
+                              f"and the log's normal forces {log.normal_force.shape} differ")
+        e = f_nd - log.normal_force
+        terms["internal_force"] = jnp.mean(e * e) / lc["internal_force"]["scale"] ** 2
     if w("effort"):
         terms["effort"] = jnp.mean(jnp.sum(log.tau * log.tau, axis=-1)) / lc["effort"][
             "scale"] ** 2
+    if w("actuator_effort"):
+        terms["actuator_effort"] = jnp.mean(jnp.sum(log.ctrl * log.ctrl, axis=-1)) / lc[
+            "actuator_effort"]["scale"] ** 2
     total = sum(w(k) * v for k, v in terms.items())
     return jnp.asarray(total), terms
 
@@ -246,16 +295,21 @@ class TuneTask:
     settings: dict
     names: tuple[str, ...]     # tuned fields of the controller params
     params_full: Any           # the controller's default params (untuned fields come from here)
-    start: dict                # tuned fields at the start (start_scale applied)
+    start: dict                # tuned fields at the start (start_scale applied), log-gains
     penalty: Any = None        # params-only loss term (tune.theorem1), gains -> scalar
+    representation: str = "log"  # the controller's params: "log" or "softplus" of the gains
 
     @property
     def engine(self):
         return self.setup.engine
 
     def full_params(self, sub: Mapping) -> Any:
-        """Controller params with the tuned fields replaced by ``sub``."""
-        return _replace(self.params_full, {k: jnp.asarray(v) for k, v in sub.items()})
+        """Controller params with the tuned fields replaced by ``sub`` (log-gains; for a
+        softplus controller each becomes softplus^-1(exp(sub)), see the module notes)."""
+        vals = {k: jnp.asarray(v) for k, v in sub.items()}
+        if self.representation == "softplus":
+            vals = {k: _softplus_param_of_log(v) for k, v in vals.items()}
+        return _replace(self.params_full, vals)
 
     def n_logs(self, duration: float | None = None) -> int:
         return self.engine.n_logs_for(float(duration or self.settings["duration"]))
@@ -463,6 +517,34 @@ def _theorem1_for(st, settings):
     return theorem1_term(settings, bounds, rows, float(st.world.meta["pad"]["stiffness"]))
 
 
+def plays_back_plan(cfg) -> bool:
+    """Whether the config's controller is ``parallel_force`` playing back a plan computed once
+    at build time (``controller.params.plan_dt`` and ``duration`` set, see
+    :func:`armhand_jax.control.parallel_force.from_world`) instead of running its planner in
+    the loop."""
+    c = cfg.get("controller") if isinstance(cfg, Mapping) else None
+    if not isinstance(c, Mapping) or c.get("name") != "parallel_force":
+        return False
+    p = c.get("params") or {}
+    return isinstance(p, Mapping) and p.get("plan_dt") is not None and p.get(
+        "duration") is not None
+
+
+def check_plan_playback(cfg, settings: Mapping) -> None:
+    """Refuse ``tune.params`` naming planner params and a ``tune.temperature`` for a
+    played-back plan (:func:`plays_back_plan`): they would reach the params, not the rollout."""
+    if not plays_back_plan(cfg):
+        return
+    hint = ("the plan is computed once and played back (controller.params.plan_dt and "
+            "duration); set both to null to run the planner inside the rollout")
+    dead = [n for n in settings.get("params") or [] if str(n).startswith("planner.")]
+    if dead:
+        raise ConfigError(f"tune.params: {dead} cannot change the loss: {hint}")
+    if settings.get("temperature") is not None:
+        raise ConfigError(f"tune.temperature: the relaxed switches are the planner's, which "
+                          f"the rollout does not run: {hint}")
+
+
 def build(cfg) -> TuneTask:
     """The tuning problem of a loaded config (controller, worlds and loss from its sections)."""
     from armhand_jax.sim.setup import from_config
@@ -470,22 +552,26 @@ def build(cfg) -> TuneTask:
 
     settings = tune_settings(cfg)
     schedule_from_settings(settings["temperature"], int(settings["iterations"]))  # checks it
+    check_plan_playback(cfg, settings)
     st = from_config(cfg)
     params = st.params
     fields = _fields(params)
     names = settings["params"]
     if names is None:
         names = [f for f in fields if _is_inexact(_get_field(params, f))]
+        names = [f for f in names if not (plays_back_plan(cfg) and f.startswith("planner."))]
     for n in names:
         if n not in fields:
             opts = ", ".join(repr(o) for o in closest_first(str(n), fields))
             raise ConfigError(f"tune.params: {n!r} is not a parameter of controller "
                               f"{st.controller.name!r}; valid: {opts}")
-    shift = math.log(float(settings["start_scale"]))
-    start = {n: jnp.asarray(_get_field(params, n)) + shift for n in names}
+    rep = PARAM_REPRESENTATION.get(st.controller.name, "log")
+    to_log = _log_of_softplus_param if rep == "softplus" else jnp.asarray
+    shift = math.log(float(settings["start_scale"]))  # every tuned gain times start_scale
+    start = {n: to_log(_get_field(params, n)) + shift for n in names}
     penalty = None if settings["theorem1"] is None else _theorem1_for(st, settings["theorem1"])
     return TuneTask(setup=st, settings=settings, names=tuple(names), params_full=params,
-                    start=start, penalty=penalty)
+                    start=start, penalty=penalty, representation=rep)
 
 
 def params_to_json(sub: Mapping) -> dict:
