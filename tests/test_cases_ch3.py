@@ -199,3 +199,41 @@ def test_configured_controller_on_mjx_follows_cpu_mujoco(tmp_path):
     np.testing.assert_allclose(a["normal_force"], b["normal_force"], atol=1e-6)
     np.testing.assert_allclose(a["info.force_error"], b["info.force_error"], atol=1e-6)
     assert np.abs(a["q"][0, -1] - a["q"][0, 0]).max() > 1e-6  # the loop moved the joints
+
+
+def test_theorem1_gains_check_agrees_with_the_rho_scan_and_the_tuners_term(world):
+    """Per finger at the initial grasp: holding for some rho is what the rho scan says, the
+    reported ratios are > 1 for every condition exactly where that finger's penalty is 0 at
+    margin 0, and the penalties add up to the tuner's Theorem 1 term."""
+    from armhand_jax.cases.ch3 import PLANAR_ROWS, theorem1_gains_check
+    from armhand_jax.control.parallel_force import (
+        ParallelForceGains,
+        Theorem1Bounds,
+        Theorem1Gains,
+        theorem1_rho_scan,
+    )
+    from armhand_jax.tune.task import THEOREM1_DEFAULTS, theorem1_term
+
+    cfg, w = world
+    c = cfg.controller.params
+    q0 = np.asarray(w.system.q_from_qpos(np.asarray(w.qpos0)))
+    k = float(w.meta["pad"]["stiffness"])
+    res = theorem1_gains_check(w.system, q0, c.K_P, c.K_D, c.k_F, c.k_I, k)
+    K_P, K_D = np.asarray(c.K_P, float), np.asarray(c.K_D, float)
+    rhos = jnp.asarray(np.logspace(-3, 4, 141))
+    for j, r in enumerate(res):
+        rows = list(PLANAR_ROWS[len(w.system.fingers[j].q_index)])
+        assert r["rows"] == rows
+        b = r["bounds"]
+        scan = theorem1_rho_scan(
+            Theorem1Gains(K_P=jnp.asarray(K_P[rows]), K_D=jnp.asarray(K_D[rows]),
+                          k_F=float(np.asarray(c.k_F)[j]), k_I=float(c.k_I)),
+            Theorem1Bounds(b["lambda_m"], b["lambda_M"], b["k_c"], 0.0, 0.01, 1.0, k), rhos)
+        assert r["holds_corrected"] == bool(np.any(np.asarray(scan.holds_corrected)))
+        assert (r["penalty"] == 0.0) == (min(r["ratio"].values()) >= 1.05 * (1 - 1e-6))
+    lg = lambda v, n: jnp.log(jnp.broadcast_to(jnp.asarray(v, float), (n,)))  # noqa: E731
+    gains = ParallelForceGains(K_P=lg(K_P, 6), K_D=lg(K_D, 6), k_F=lg(c.k_F, 4),
+                               k_I=lg(c.k_I, 4), arm_kp=lg(1.0, 4), arm_kd=lg(1.0, 4))
+    term = theorem1_term({**THEOREM1_DEFAULTS, "weight": 1.0}, [r["bounds"] for r in res],
+                         [r["rows"] for r in res], k)
+    np.testing.assert_allclose(float(term(gains)), sum(r["penalty"] for r in res), rtol=1e-5)

@@ -18,7 +18,8 @@ worlds first, see :mod:`armhand_jax.cases`) it computes, per world,
 
 :func:`plots` draws figures mirroring Figs. 3.3-3.7 (colours: finger 1 blue, 2 red, 3 green,
 4 black, as in the thesis). Desired values come from the config (``controller.params`` of
-``parallel_force`` and ``task``), defaulting to those of 3.2.4.
+``parallel_force`` and ``task``), defaulting to those of 3.2.4. :func:`theorem1_gains_check`
+checks Theorem 1 for any gains of (3.21), e.g. tuned ones, finger by finger.
 """
 
 from __future__ import annotations
@@ -333,6 +334,66 @@ def theorem1_check(cfg, traj: Mapping, setup, w: int = 0, stride: int = 50,
     return out
 
 
+def theorem1_gains_check(system, q, K_P, K_D, k_F, k_I, k: float, Phi: float = 0.01,
+                         k_n: float = 0.0, rhos=None, delta: float = 0.05) -> list[dict]:
+    """Theorem 1 (A.19)-(A.30) for given gains of the parallel force/pose law (3.21), finger by
+    finger, with the model bounds of :func:`~armhand_jax.control.parallel_force.
+    operational_space_bounds` over the joint configurations ``q`` (K, n) (one row: e.g. the
+    initial grasp) on each finger's planar rows (:data:`PLANAR_ROWS`).
+
+    ``K_P``, ``K_D``: (6,) operational rows [x, y, z, rx, ry, rz] shared by the fingers;
+    ``k_F``, ``k_I``: scalars or (N,); ``k``: pad stiffness; rho is scanned over ``rhos``
+    (default 141 values from 1e-3 to 1e4). Per finger: ``rows``, ``bounds``, ``holds`` (as
+    printed) and ``holds_corrected`` (P > 0 in place of (A.20), see
+    :class:`~armhand_jax.control.parallel_force.Theorem1Result`) for some rho, the rho of the
+    smallest :func:`~armhand_jax.control.parallel_force.theorem1_penalty` (``rho_best``), that
+    penalty, and ``ratio``: lhs / rhs of each condition of
+    :data:`~armhand_jax.control.parallel_force.THEOREM1_CONDITIONS` at ``rho_best`` (> 1: holds
+    by that factor)."""
+    import jax
+    import jax.numpy as jnp
+
+    from armhand_jax.control.parallel_force import (
+        THEOREM1_CONDITIONS,
+        Theorem1Bounds,
+        Theorem1Gains,
+        operational_space_bounds,
+        theorem1_penalty,
+        theorem1_rho_scan,
+        theorem1_sides,
+    )
+
+    N = system.n_fingers
+    K_P = np.broadcast_to(np.asarray(K_P, float), (6,))
+    K_D = np.broadcast_to(np.asarray(K_D, float), (6,))
+    k_F = np.broadcast_to(np.asarray(k_F, float), (N,))
+    k_I = np.broadcast_to(np.asarray(k_I, float), (N,))
+    rhos = jnp.asarray(np.logspace(-3, 4, 141) if rhos is None else rhos, float)
+    qs = np.atleast_2d(np.asarray(q, float))
+    out = []
+    for j in range(N):
+        rows = PLANAR_ROWS.get(len(system.fingers[j].q_index), (0, 2))
+        b = operational_space_bounds(system, qs, j, rows)
+        bounds = Theorem1Bounds(lambda_m=b["lambda_m"], lambda_M=b["lambda_M"], k_c=b["k_c"],
+                                k_n=float(k_n), Phi=float(Phi), rho=1.0, k=float(k))
+        g = Theorem1Gains(K_P=jnp.asarray(K_P[list(rows)]), K_D=jnp.asarray(K_D[list(rows)]),
+                          k_F=float(k_F[j]), k_I=float(k_I[j]))
+        r = theorem1_rho_scan(g, bounds, rhos)
+        pens = np.asarray(jax.vmap(lambda rr, g=g, bounds=bounds: theorem1_penalty(
+            g, bounds._replace(rho=rr), delta))(rhos))
+        i = int(np.argmin(pens))
+        lhs, rhs = theorem1_sides(g, bounds._replace(rho=rhos[i]), delta)
+        out.append({
+            "finger": j + 1, "rows": list(rows), "bounds": b,
+            "holds": bool(np.any(np.asarray(r.holds))),
+            "holds_corrected": bool(np.any(np.asarray(r.holds_corrected))),
+            "rho_best": float(rhos[i]), "penalty": float(pens[i]),
+            "ratio": dict(zip(THEOREM1_CONDITIONS, _flt(np.asarray(lhs) / np.asarray(rhs)),
+                              strict=True)),
+        })
+    return out
+
+
 def evaluate(cfg, traj: Mapping, setup, theorem1: bool = True) -> dict:
     """``{"worlds": [...], "summary": {...}}`` of the 3.2 case study (see the module doc);
     ``theorem1``: add :func:`theorem1_check` of world 0 to the summary."""
@@ -355,10 +416,9 @@ def evaluate(cfg, traj: Mapping, setup, theorem1: bool = True) -> dict:
 
 def plots(out: str, cfg, traj: Mapping, setup) -> list[str]:
     """Figures mirroring Figs. 3.3-3.7 of world 0, plus margins; returns the PNG paths."""
-    import matplotlib
+    from armhand_jax.plotting import pyplot
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     s = world_quantities(cfg, traj, setup, 0)
     t = s["t"]
