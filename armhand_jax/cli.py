@@ -135,10 +135,9 @@ def _summary(per_world: list[dict]) -> dict:
 
 
 def _plots(out: str, log: dict, world) -> list[str]:
-    import matplotlib
+    from armhand_jax.plotting import pyplot
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     files = []
     t = log["t"]

@@ -103,10 +103,9 @@ def main(argv=None) -> dict:
 
 
 def _plot(m, d, system, tips, contacts, normals, path):
-    import matplotlib
+    from armhand_jax.plotting import pyplot
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     fig, ax = plt.subplots(figsize=(6, 5))
     for arm in system.arms:

@@ -293,10 +293,9 @@ def evaluate(cfg, traj: Mapping, setup) -> dict:
 
 def plots(out: str, cfg, traj: Mapping, setup) -> list[str]:
     """PNG figures mirroring Figs. 4.4-4.10 for world 0; returns their paths."""
-    import matplotlib
+    from armhand_jax.plotting import pyplot
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     case = _case(cfg)
     ev = evaluate(cfg, traj, setup)["worlds"][0]

@@ -521,10 +521,9 @@ def evaluate(cfg, traj: Mapping, setup) -> dict:
 def plots(out: str, cfg, traj: Mapping, setup, world: int = 0) -> list[str]:
     """PNG figures of world ``world``, mirroring Figs. 5.3-5.7, plus the compliance against the
     applied push; returns their paths."""
-    import matplotlib
+    from armhand_jax.plotting import pyplot
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     task = task_of(cfg)
     t = np.asarray(traj["t"], float)

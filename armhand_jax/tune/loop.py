@@ -214,10 +214,9 @@ def write_outputs(result: TuneResult, out_dir: str, wall_time_s: float | None = 
     with open(os.path.join(out_dir, "tune.json"), "w") as f:
         json.dump(summary, f, indent=2)
     if result.history:
-        import matplotlib
+        from armhand_jax.plotting import pyplot
 
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
+        plt = pyplot()
 
         fig, ax = plt.subplots(1, 2, figsize=(9, 3.2))
         ax[0].semilogy(result.losses)
