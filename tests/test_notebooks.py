@@ -9,7 +9,9 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 NOTEBOOKS = sorted(f for f in os.listdir(os.path.join(ROOT, "notebooks")) if f.endswith(".ipynb"))
 
 
-@pytest.mark.slow  # 8.6 min cold on 2 cores (three compilations of the chapter 4 controller)
+@pytest.mark.slow  # 2 cores, cold: ch3 about 6 min, ch4 8.6 min (three compilations of its
+# controller), ch5 about 25 min (the gradient of the WAM's closed loop compiles in one cell;
+# 3 min warm)
 @pytest.mark.parametrize("name", NOTEBOOKS)
 def test_notebook_executes(name, tmp_path):
     nbformat = pytest.importorskip("nbformat")
@@ -21,7 +23,7 @@ def test_notebook_executes(name, tmp_path):
     old = {k: os.environ.get(k) for k in env}
     os.environ.update(env)
     try:
-        client = nbclient.NotebookClient(nb, timeout=1800, kernel_name="python3",
+        client = nbclient.NotebookClient(nb, timeout=3600, kernel_name="python3",
                                          resources={"metadata": {"path": str(tmp_path)}})
         # run from a copy of the repository layout's point of view: the notebook looks for
         # configs/ in . and ..; point it at the repository root
