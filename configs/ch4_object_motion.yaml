@@ -73,9 +73,21 @@ controller:
     # 16 mm in 0.5 s (k_o = 1e-3: 0.46 mm). Translation: sqrt(K_p/m) = 55 rad/s. Chosen: the
     # bandwidths 8.4 rad/s (k_o = 0.1) and 32 rad/s (K_p = 1e3), critically damped
     # (K_v = 2 sqrt(K m)); with them the regrasp no longer diverges (CPU MuJoCo runs).
-    K_v: [63.0, 63.0, 0.024]
-    K_p: 1000.0
-    k_o: 0.1
+    # This motion, with follow_object: planned (below), needs a stiffer object: with k_o = 0.1
+    # the ellipse turns by 0.1-0.5 rad during and after the motion (also without the
+    # feedforward: 0.41 rad at 4 s), the contacts slide, finger 1's normal force runs to 0 and
+    # the run diverges at 3.25 s. Measured (planned, seed 0, 4 s; rms / max position error,
+    # final normal-force error): k_o = 0.3: contact lost, 0.69 rad; 1: 2.27 / 4.8 mm, 2.37 N;
+    # 1.5: 2.23 / 11.6 mm (grows at the end); 2: 1.90 / 3.9 mm, 1.82 N (seeds 1, 2: 1.72, 1.86
+    # mm); 3: 1.91 / 7.7 mm; 4: 1.98 / 7.1 mm. Then K_p: 1500: 1.28 / 4.0 mm, 2.43 N (seeds
+    # 1-3: 1.31, 1.26, 1.30 mm; max 5.7, 2.8, 4.2 mm; min normal force >= 1.3 N); 2000: 2.01 /
+    # 14.4 mm, final force error 9.8 N. Held to 6 s: K_p = 1500 keeps the grasp (max 11.7 mm
+    # near 5.3 s, min force 0.08 N), K_p = 1000 loses it, and the previous gains (k_o = 0.1,
+    # no feedforward) diverge. Chosen k_o = 2, K_p = 1.5e3: bandwidths 37.5 and 38.7 rad/s
+    # (above the ~27 1/s estimate, but measured to hold here), critically damped.
+    K_v: [77.0, 77.0, 0.107]
+    K_p: 1500.0
+    k_o: 2.0
     f_o: 10.0                 # internal force magnitude (4.2.1)
     # K_q0 (not in the thesis; package default 10): with damping only, the internal motions
     # of the 7-joint arms integrate the 90 % link-mass mismatch into joint drifts of 3-5
@@ -118,8 +130,12 @@ controller:
     # within 0.3-0.7 s after the motion stops, the object slides 5-8 mm in +x and the grasp is
     # lost before 4 s (also with pad friction 0, or a pseudo-inverse damping of 0.01);
     # following the measured object twist (follow_object: measured) removes the fingers'
-    # damping of the object and diverges at 2.5 s. Kept off: the grasp holds for 4 s.
-    follow_object: false
+    # damping of the object and diverges at 2.5 s. The loss of finger 1 with planned is the
+    # object's rotation (0.49 rad at 3.2 s with k_o = 0.1), not the feedforward (the quintic's
+    # velocity and acceleration reach zero smoothly at t_end); with k_o = 2 and K_p = 1500
+    # (above) planned tracks within 1.3 mm rms (the previous gains without it: 5.46 mm;
+    # k_o = 2 without it: 5.20 mm, the lag remains).
+    follow_object: planned
     trajectory:               # the task's motion, for the controller (4.2.2)
       displacement: [0.05, -0.10, 0.0]   # downward, see the top of this file
       t_start: 0.5
