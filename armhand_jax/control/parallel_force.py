@@ -146,6 +146,14 @@ def _lambda_min(K: Array) -> Array:
     return jnp.min(K)
 
 
+def _theorem1_scalars(gains: Theorem1Gains, bounds: Theorem1Bounds) -> tuple:
+    """(lambda_m(K_P), lambda_m(K_D), k_F, k_I, rho, k) of Theorem 1, after checking rho."""
+    _check_rho(bounds.rho)
+    kF, kI = jnp.asarray(gains.k_F, float), jnp.asarray(gains.k_I, float)
+    return (_lambda_min(gains.K_P), _lambda_min(gains.K_D), kF, kI,
+            jnp.asarray(bounds.rho, float), jnp.asarray(bounds.k, float))
+
+
 def theorem1_conditions(gains: Theorem1Gains, bounds: Theorem1Bounds,
                         q22_floor=None) -> Theorem1Result:
     """Check Theorem 1's sufficient conditions (A.20) and (A.29)-(A.30) for given gains.
@@ -156,11 +164,7 @@ def theorem1_conditions(gains: Theorem1Gains, bounds: Theorem1Bounds,
     dropped to +inf there).
     """
     b = bounds
-    _check_rho(b.rho)
-    kP = _lambda_min(gains.K_P)
-    kD = _lambda_min(gains.K_D)
-    kF, kI = jnp.asarray(gains.k_F, float), jnp.asarray(gains.k_I, float)
-    rho, k = jnp.asarray(b.rho, float), jnp.asarray(b.k, float)
+    kP, kD, kF, kI, rho, k = _theorem1_scalars(gains, bounds)
     # (A.20)
     lhs20 = rho * kD + kP
     rhs20 = jnp.maximum(2 * rho**2 * b.lambda_M**2 / b.lambda_m, kI * k / rho)
@@ -215,11 +219,7 @@ def theorem1_sides(gains: Theorem1Gains, bounds: Theorem1Bounds, delta=0.05
     ``lhs_i / rhs_i`` is the factor by which condition i holds (> 1) or fails (< 1). Inputs may
     be traced."""
     b = bounds
-    _check_rho(b.rho)
-    kP = _lambda_min(gains.K_P)
-    kD = _lambda_min(gains.K_D)
-    kF, kI = jnp.asarray(gains.k_F, float), jnp.asarray(gains.k_I, float)
-    rho, k = jnp.asarray(b.rho, float), jnp.asarray(b.k, float)
+    kP, kD, kF, kI, rho, k = _theorem1_scalars(gains, bounds)
     lhs_p, rhs_p = rho * kD + kP, rho**2 * b.lambda_M + kI * k / rho
     lhs_q, rhs_q = rho * kP, kI * k * (1 + b.Phi * b.k_n)
     ratio = jnp.maximum(jnp.asarray(delta, float) / (1 + jnp.asarray(delta, float)), 1e-6)
