@@ -116,6 +116,33 @@ def test_world_mean_loss_leaves_out_worlds_with_a_nonfinite_gradient():
     assert not np.isfinite(float(jax.grad(plain)({"a": jnp.asarray(a)})["a"]))
 
 
+def test_a_diverged_world_counts_at_the_diverged_loss_and_gives_no_gradient():
+    a, D = 2.0, 100.0
+    data = jnp.array([1.0, 3.0, 4.0])  # world 2 diverges
+    f = world_mean_loss(_toy_world, _toy_mapped(data), diverged_loss=D)
+    key, T = jax.random.PRNGKey(0), jnp.asarray(0.0)
+    (v, aux), g = jax.value_and_grad(f, has_aux=True)({"a": jnp.asarray(a)}, key, T)
+    np.testing.assert_allclose(float(v), (np.sqrt(a) + np.sqrt(3 * a) + D) / 3, rtol=1e-6)
+    np.testing.assert_allclose(float(aux["loss_running"]), (np.sqrt(a) + np.sqrt(3 * a)) / 2,
+                               rtol=1e-6)
+    # the gradient: mean over the two running worlds, finite
+    np.testing.assert_allclose(float(g["a"]), (1.0 + np.sqrt(3.0)) / (2 * np.sqrt(a)) / 2,
+                               rtol=1e-6)
+    # every world diverged: the value is the constant, never the 0 of an empty mean
+    f_all = world_mean_loss(_toy_world, _toy_mapped(jnp.array([4.0, 5.0])), diverged_loss=D)
+    assert float(f_all({"a": jnp.asarray(a)}, key, T)[0]) == D
+    f_old = world_mean_loss(_toy_world, _toy_mapped(jnp.array([4.0, 5.0])))
+    assert float(f_old({"a": jnp.asarray(a)}, key, T)[0]) == 0.0
+
+
+@pytest.mark.parametrize("bad", [-1.0, float("inf"), "big", True])
+def test_diverged_loss_must_be_a_finite_non_negative_number_or_null(bad):
+    with pytest.raises(ConfigError, match="tune.diverged_loss"):
+        tune_settings({"tune": {"diverged_loss": bad}})
+    assert tune_settings({"tune": {"diverged_loss": None}})["diverged_loss"] is None
+    assert tune_settings({})["diverged_loss"] == 1.0e6
+
+
 def test_world_mean_loss_gradient_is_the_gradient_of_the_mean_when_all_are_finite():
     data = jnp.array([1.0, 3.0, 0.5, 2.0])
     f = world_mean_loss(_toy_world, _toy_mapped(data))

@@ -152,11 +152,19 @@ def validate_main(argv=None) -> int:
         return 2
 
 
-def _metrics(losses, diverged, terms, log) -> dict:
+def _metrics(losses, diverged, terms, log, diverged_loss=None) -> dict:
+    """Validation metrics of one gain set on one engine. ``loss_mean`` is the batch loss of
+    tuning: the mean over the worlds with each diverged one counted at ``diverged_loss``
+    (``tune.diverged_loss``; None: left out), so gains that make worlds diverge cannot beat
+    gains that don't; ``loss_mean_running`` is the mean over the running worlds."""
     info = log.info
     ok = ~np.asarray(diverged)
-    out = {"loss_mean": float(np.mean(np.asarray(losses)[ok])) if ok.any() else float("nan"),
-           "loss_per_world": np.asarray(losses).tolist(), "n_diverged": int((~ok).sum())}
+    losses = np.asarray(losses, float)
+    running = float(np.mean(losses[ok])) if ok.any() else float("nan")
+    mean = running if diverged_loss is None else float(
+        np.mean(np.where(ok, losses, float(diverged_loss))))
+    out = {"loss_mean": mean, "loss_mean_running": running,
+           "loss_per_world": losses.tolist(), "n_diverged": int((~ok).sum())}
     for k, v in terms.items():
         out[f"term_{k}"] = float(np.mean(np.asarray(v)[ok])) if ok.any() else float("nan")
     if "object_position_error" in info:
@@ -212,7 +220,7 @@ def _validate(args) -> int:
         res = {}
         for label, sub in sets.items():
             losses, div, terms, log = run(task.full_params(sub), key)
-            res[label] = _metrics(losses, div, terms, parallel.to_host(log))
+            res[label] = _metrics(losses, div, terms, parallel.to_host(log), s["diverged_loss"])
         report["engines"]["mjx"] = res
         report["mjx_devices"] = mesh.size
     if args.engine in ("both", "mujoco"):
@@ -235,7 +243,7 @@ def _validate(args) -> int:
                                  s["loss"]) for i in range(W)]
             losses = np.array([float(x[0]) for x in lw])
             terms = {k: np.array([float(x[1][k]) for x in lw]) for k in lw[0][1]}
-            res[label] = _metrics(losses, np.array(divs), terms, log)
+            res[label] = _metrics(losses, np.array(divs), terms, log, s["diverged_loss"])
         report["engines"]["mujoco"] = res
     for res in report["engines"].values():
         res["tuned_beats_initial"] = bool(res["tuned"]["loss_mean"] < res["initial"]["loss_mean"])

@@ -30,6 +30,8 @@ The ``tune`` section of a config (all keys optional; defaults in :data:`TUNE_DEF
                               # rhos: null} adds weight * sum over fingers of Theorem 1's
                               # penalty (armhand_jax.control.parallel_force), a params-only term:
                               # per failing condition about log(factor by which it fails)^2
+      diverged_loss: 1.0e6    # the loss a diverged world counts with in the batch loss (no
+                              # gradient from it); null: diverged worlds are left out
 
 The terms are read from the controller's ``info`` in the rollout log
 (``object_position_error``, ``object_orientation_error``, ``normal_force_error`` (or
@@ -41,8 +43,13 @@ self-balancing internal forces of (5.1)) with the plant's pad forces k dl of the
 log's ``ctrl`` (controllers that command through the world's motors, such as
 ``wrist_impedance`` on the WAM, whose ``tau`` is zero). A
 term whose info is absent is skipped, and a weight of 0 switches a term off. The loss of a
-batch is the mean over the worlds that did not diverge (double-``where``), so a diverged world
-reaches neither the loss nor its gradient; the number of diverged worlds is reported.
+batch is the mean over its worlds with each diverged world counted at ``diverged_loss``, a
+constant: a diverged world's NaN reaches neither the loss nor its gradient (double-``where``),
+but gains that make worlds diverge cannot look better than gains that don't (with diverged
+worlds simply left out, gains under which every world diverges scored a loss of 0, and the
+gradient-free baselines took them as their best). ``diverged_loss: null`` leaves them out
+instead. The number of diverged worlds and the mean over the running ones
+(``loss_running``) are reported.
 
 The optimiser works on the logs of the tuned gains (transform ``identity``), whatever the
 controller's own representation (:data:`PARAM_REPRESENTATION`): for a log-gain controller
@@ -107,6 +114,7 @@ TUNE_DEFAULTS: dict = {
         "actuator_effort": {"weight": 0.0, "scale": 1.0},
     },
     "theorem1": None,         # {weight, Phi, k_n, delta, rhos}: parallel_force only
+    "diverged_loss": 1.0e6,   # the loss a diverged world counts with (null: left out)
 }
 
 THEOREM1_DEFAULTS: dict = {"weight": 1.0, "Phi": 0.01, "k_n": 0.0, "delta": 0.05, "rhos": None}
@@ -172,6 +180,11 @@ def tune_settings(cfg) -> dict:
     for k in ("duration", "learning_rate", "clip", "start_scale"):
         if isinstance(out[k], bool) or not isinstance(out[k], int | float) or not out[k] > 0:
             raise ConfigError(f"tune.{k}: expected a positive number, got {out[k]!r}")
+    d = out["diverged_loss"]
+    if d is not None and (isinstance(d, bool) or not isinstance(d, int | float)
+                          or not math.isfinite(d) or d < 0):
+        raise ConfigError(f"tune.diverged_loss: expected a finite non-negative number or null, "
+                          f"got {d!r}")
     return out
 
 
@@ -380,7 +393,8 @@ class TuneTask:
         the temperature, put into the controller's relaxed switches
         (:func:`armhand_jax.planner.relax.with_temperature`).
 
-        The value is the mean over the worlds that did not diverge. The gradient is taken per
+        The value is the mean over the worlds, a diverged one counted at
+        ``tune.diverged_loss`` (:func:`world_mean_loss`). The gradient is taken per
         world (``vmap`` of ``value_and_grad``: the same backward pass as the gradient of the
         mean, reduced after it) and averaged over the worlds that did not diverge and whose
         own gradient is finite; ``aux["nonfinite_grad_worlds"]`` counts the others, so one
@@ -403,7 +417,8 @@ class TuneTask:
             return loss, (diverged, terms)
 
         mean_loss = world_mean_loss(
-            world, lambda f: self._mapped(f, n_worlds, seed, mesh, lambda run: run))
+            world, lambda f: self._mapped(f, n_worlds, seed, mesh, lambda run: run),
+            s["diverged_loss"])
 
         pen = self.penalty
 
@@ -418,19 +433,24 @@ class TuneTask:
         return loss
 
 
-def world_mean_loss(world, mapped):
+def world_mean_loss(world, mapped, diverged_loss=None):
     """The batch loss of :meth:`TuneTask.loss_fn` with its per-world gradient.
 
     Args:
       world: ``(sub, model, key, T) -> (loss, (diverged, terms))`` for one world.
       mapped: ``f -> run(sub, key, T)``, ``f`` mapped over the worlds (outputs batched).
+      diverged_loss: the constant loss a diverged world counts with (``tune.diverged_loss``);
+        None: diverged worlds are left out of the mean.
 
     Returns ``mean_loss(sub, key, T) -> (loss, aux)``: the mean of the per-world losses over
-    the worlds that did not diverge, with ``aux`` holding the counts ``diverged`` and
-    ``nonfinite_grad_worlds`` and the masked means ``term_*``. Under differentiation (a
-    ``custom_vjp``) each world's own gradient is taken (``vmap`` of ``value_and_grad``) and
-    the gradient is their mean over the worlds that did not diverge and whose gradient is
-    finite -- equal to the gradient of the value wherever all of them are finite.
+    all W worlds, each diverged one counted at ``diverged_loss`` (None: the mean over the
+    worlds that did not diverge), with ``aux`` holding the counts ``diverged`` and
+    ``nonfinite_grad_worlds``, the mean over the running worlds ``loss_running`` and their
+    masked means ``term_*``. Under differentiation (a ``custom_vjp``) each world's own
+    gradient is taken (``vmap`` of ``value_and_grad``) and the gradient is their mean over the
+    worlds that did not diverge and whose gradient is finite (a diverged world's constant has
+    none) -- equal to the gradient of the value wherever no world diverged and all gradients
+    are finite.
     """
     from armhand_jax.sim import masked_mean
 
@@ -438,11 +458,17 @@ def world_mean_loss(world, mapped):
     with_grad = mapped(jax.value_and_grad(world, has_aux=True))
 
     def summary(losses, diverged, terms, bad):
+        running = masked_mean(losses, diverged)
         aux = {"diverged": jnp.sum(diverged).astype(losses.dtype),
-               "nonfinite_grad_worlds": jnp.sum(bad & ~diverged).astype(losses.dtype)}
+               "nonfinite_grad_worlds": jnp.sum(bad & ~diverged).astype(losses.dtype),
+               "loss_running": running}
         for k, v in terms.items():
             aux[f"term_{k}"] = masked_mean(v, diverged)
-        return masked_mean(losses, diverged), aux
+        if diverged_loss is None:
+            return running, aux
+        safe = jnp.where(diverged, 0.0, losses)  # a diverged world's NaN stays out
+        value = jnp.mean(jnp.where(diverged, jnp.asarray(diverged_loss, losses.dtype), safe))
+        return value, aux
 
     @jax.custom_vjp
     def mean_loss(sub, key, T):
