@@ -110,7 +110,13 @@ def main(argv=None) -> dict:
             "first_step_s (compile)": steps[0] if steps else None,
             "step_s_median": float(np.median(steps[1:])) if len(steps) > 1 else None,
             "nonfinite_grad_iterations": int(sum(x["nonfinite_grad_entries"] > 0 for x in h)),
-            "heldout_loss": float(held(r.params)), "params": params_to_json(r.params)}
+            # the best evaluated params, as the baselines report theirs (the last update is
+            # never evaluated and may have stepped into divergence)
+            "best_iteration": r.best_iteration,
+            "heldout_loss": float(held(r.params_best if r.params_best is not None
+                                       else r.params)),
+            "params": params_to_json(r.params_best if r.params_best is not None
+                                     else r.params)}
         save()
     for m in ("cma_es", "random_search"):
         if m not in a.methods:

@@ -16,6 +16,7 @@ import pytest
 
 from armhand_jax.errors import ConfigError
 from armhand_jax.tune import constrain, run, unconstrain
+from armhand_jax.tune.loop import default_optimizer
 
 
 def test_transforms_round_trip_and_respect_their_ranges():
@@ -162,3 +163,30 @@ def test_tuning_killed_with_sigkill_resumes_to_the_same_result(tmp_path):
     assert [h["loss"] for h in ra["history"]] == [h["loss"] for h in rb["history"]]
     tune_b = json.loads(open(os.path.join(b, "tune.json")).read())
     assert tune_b["resumed_from"] == killed_at
+
+
+def test_the_best_evaluated_params_are_kept_when_a_step_overshoots(tmp_path):
+    # loss a^2 from a = 0.1 with adam at learning rate 1: the first update jumps to about -0.9,
+    # so the params evaluated first (iteration 0) stay the best, while the last ones do not
+    def loss_fn(p, key):
+        return jnp.sum(p["a"] ** 2), {}
+
+    p0 = {"a": jnp.asarray(0.1)}
+    spec = {"a": "identity"}
+    r = run(loss_fn, p0, spec, iterations=4, optimizer=default_optimizer(1.0, 10.0),
+            progress=False)
+    assert r.best_iteration == 0
+    np.testing.assert_allclose(float(r.params_best["a"]), 0.1, rtol=1e-6)
+    np.testing.assert_allclose(r.best_loss, 0.01, rtol=1e-5)
+    assert abs(float(r.params["a"])) > 0.3
+    assert r.best_loss == min(h["loss"] for h in r.history)
+    # kept across an interruption: stop after 2, resume to 4, the same best
+    d = str(tmp_path / "run")
+    run(loss_fn, p0, spec, iterations=4, optimizer=default_optimizer(1.0, 10.0),
+        out_dir=d, checkpoint_every=1, stop_after=2, progress=False)
+    r2 = run(loss_fn, p0, spec, iterations=4, optimizer=default_optimizer(1.0, 10.0),
+             out_dir=d, checkpoint_every=1, resume=True, progress=False)
+    assert r2.best_iteration == 0 and r2.resumed_from == 2
+    np.testing.assert_allclose(float(r2.params_best["a"]), 0.1, rtol=1e-6)
+    pj = json.load(open(tmp_path / "run" / "params.json"))
+    assert pj["best_iteration"] == 0 and abs(pj["params_best"]["a"] - 0.1) < 1e-6

@@ -110,6 +110,9 @@ def _tune(args) -> int:
                    " (the controller's params are softplus^-1(exp(value)))"
                    if task.representation == "softplus" else " (the controller's own params)"),
                "params": params_to_json(res.params),
+               "params_best": None if res.params_best is None else params_to_json(
+                   res.params_best),
+               "best_iteration": res.best_iteration,
                "params_initial": params_to_json(task.start), "settings": s})
     with open(os.path.join(out, "params.json"), "w") as f:
         json.dump(pj, f, indent=2)
@@ -144,6 +147,9 @@ def validate_main(argv=None) -> int:
     _common(p)
     p.add_argument("--params", required=True, help="params.json written by armhand tune")
     p.add_argument("--engine", choices=("both", "mjx", "mujoco"), default="both")
+    p.add_argument("--best", action="store_true",
+                   help="validate the params with the lowest training loss (params_best) "
+                        "instead of those after the last update")
     args = p.parse_args(argv)
     try:
         return _validate(args)
@@ -207,8 +213,10 @@ def _validate(args) -> int:
     W, seed = int(s["validate_worlds"]), int(s["seed"]) + 1000
     key = jax.random.PRNGKey(seed)
     keys = jax.random.split(key, W)
+    if args.best and pj.get("params_best") is None:
+        raise ArmhandError(f"{args.params}: no params_best (no finite training loss)")
     sets = {"initial": params_from_json(pj["params_initial"]),
-            "tuned": params_from_json(pj["params"])}
+            "tuned": params_from_json(pj["params_best"] if args.best else pj["params"])}
     unknown = [k for k in sets["tuned"] if k not in task.names]
     if unknown:
         raise ArmhandError(f"{args.params} tunes {unknown}, which the config's tune.params "

@@ -9,6 +9,10 @@ optimises the unconstrained leaves of :mod:`armhand_jax.tune.transforms`:
   finite makes no update, so the optimizer state never turns non-finite;
 - the key of iteration ``i`` is ``fold_in(PRNGKey(seed), i)``, so a run's result depends only
   on its seed and settings, not on where it was interrupted;
+- the params with the lowest loss seen (the params each iteration evaluated, before its update)
+  are kept as ``params_best`` with their iteration: a per-iteration loss is that of the params
+  going in, so the last update is never evaluated, and a step into divergence (every world
+  diverged, the loss at ``tune.diverged_loss``) leaves the best params behind it;
 - every ``checkpoint_every`` iterations the whole state (iteration, params, optimizer state,
   history) is written atomically to ``out_dir/checkpoint.pkl``; ``resume=True`` continues from it
   to the same result as an uninterrupted run (a killed run loses at most the iterations since
@@ -39,13 +43,18 @@ CHECKPOINT = "checkpoint.pkl"
 
 @dataclass
 class TuneResult:
-    """What a tuning run returns: the tuned params, the start, and the per-iteration history."""
+    """What a tuning run returns: the tuned params (after the last update), the start, the
+    per-iteration history, and the evaluated params with the lowest loss (``params_best``, its
+    ``best_iteration`` and ``best_loss``; None where no loss was finite)."""
 
     params: Any
     params_initial: Any
     history: list[dict] = field(default_factory=list)
     iterations: int = 0
     resumed_from: int | None = None
+    params_best: Any = None
+    best_iteration: int | None = None
+    best_loss: float | None = None
 
     @property
     def losses(self) -> np.ndarray:
@@ -119,6 +128,7 @@ def run(
     opt_state = opt.init(raw)
     history: list[dict] = []
     start, resumed = 0, None
+    best_raw, best_it, best_loss = raw, None, float("inf")
     ckpt_path = os.path.join(out_dir, CHECKPOINT) if out_dir else None
     if out_dir:
         os.makedirs(out_dir, exist_ok=True)
@@ -135,6 +145,9 @@ def run(
         opt_state = jax.tree.map(jnp.asarray, ck["opt_state"])
         history = ck["history"]
         start = resumed = ck["iteration"]
+        if ck.get("best_iteration") is not None:
+            best_raw = jax.tree.map(jnp.asarray, ck["best_raw"])
+            best_it, best_loss = ck["best_iteration"], ck["best_loss"]
 
     def objective(raw_p, key, T):
         if temperature is None:
@@ -160,7 +173,9 @@ def run(
         if not ckpt_path:
             return
         payload = pickle.dumps({"iteration": it, "seed": seed, "raw": _to_host(raw),
-                                "opt_state": _to_host(opt_state), "history": history})
+                                "opt_state": _to_host(opt_state), "history": history,
+                                "best_raw": _to_host(best_raw), "best_iteration": best_it,
+                                "best_loss": best_loss})
         _atomic_write(ckpt_path, payload)
 
     base = jax.random.PRNGKey(seed)
@@ -175,6 +190,8 @@ def run(
         key = jax.random.fold_in(base, it)
         T = 0.0 if temperature is None else float(temperature(it))
         (loss, aux), grads = grad_fn(raw, key, jnp.asarray(T))
+        if np.isfinite(float(loss)) and float(loss) < best_loss:  # the params evaluated
+            best_raw, best_it, best_loss = raw, it, float(loss)
         raw, opt_state, gnorm, n_bad = apply(raw, opt_state, grads, loss)
         loss = float(loss)
         rec = {"iteration": it, "loss": loss, "grad_norm": float(gnorm),
@@ -195,19 +212,27 @@ def run(
     if bar is not None:
         bar.close()
     result = TuneResult(params=constrain(raw, transform_spec), params_initial=params0,
-                        history=history, iterations=len(history), resumed_from=resumed)
+                        history=history, iterations=len(history), resumed_from=resumed,
+                        params_best=None if best_it is None else constrain(best_raw,
+                                                                           transform_spec),
+                        best_iteration=best_it,
+                        best_loss=None if best_it is None else best_loss)
     if out_dir:
         write_outputs(result, out_dir, wall_time_s=time.perf_counter() - t_run)
     return result
 
 
 def write_outputs(result: TuneResult, out_dir: str, wall_time_s: float | None = None) -> None:
-    """``params.json`` (tuned and initial gains), ``tune.json`` (history) and ``loss.png``."""
+    """``params.json`` (tuned, best and initial gains), ``tune.json`` (history) and
+    ``loss.png``."""
+    best = None if result.params_best is None else to_jsonable(result.params_best)
     with open(os.path.join(out_dir, "params.json"), "w") as f:
-        json.dump({"params": to_jsonable(result.params),
+        json.dump({"params": to_jsonable(result.params), "params_best": best,
+                   "best_iteration": result.best_iteration,
                    "params_initial": to_jsonable(result.params_initial)}, f, indent=2)
     summary = {"iterations": result.iterations, "resumed_from": result.resumed_from,
-               "wall_time_s": wall_time_s, "history": result.history}
+               "wall_time_s": wall_time_s, "best_iteration": result.best_iteration,
+               "best_loss": result.best_loss, "history": result.history}
     if result.history:
         summary["loss_initial"] = result.history[0]["loss"]
         summary["loss_final"] = result.history[-1]["loss"]
