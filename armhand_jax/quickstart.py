@@ -4,7 +4,8 @@ On the regrasp world of 4.2 (``configs/ch4_regrasp.yaml``: nominal-model mismatc
 noise on), the ten gains of the object-impedance controller (4.1)-(4.7) start detuned to 0.2
 times the config's values and are tuned by adam through the gradient of batched MJX rollouts
 (``armhand tune``); the initial and the tuned gains are then re-run on held-out randomized
-worlds in single-world CPU MuJoCo (``armhand validate --engine mujoco``). Writes, under
+worlds in single-world CPU MuJoCo (``armhand validate --engine mujoco --best``: the tuned
+gains are the evaluated ones with the lowest training loss, ``params_best``). Writes, under
 ``--out``:
 
 * ``tune/`` -- ``params.json``, ``tune.json`` (loss history, gradient norms, counts of
@@ -13,9 +14,10 @@ worlds in single-world CPU MuJoCo (``armhand validate --engine mujoco``). Writes
 * ``report.md`` -- the numbers of both in one table.
 
 The default is sized for a 2-core CPU: 2 worlds, 0.05 s rollouts, 12 iterations at learning
-rate 0.2 (log-gain space); the time goes almost all into compiling the gradient of the closed
-loop (about 7.5 minutes cold on 2 cores) and the controller for MuJoCo. ``--set`` passes config
-overrides through (``--set tune.worlds=1024`` on a GPU).
+rate 0.1 (log-gain space; at 0.2 a step took both worlds into divergence); the time goes almost
+all into compiling the gradient of the closed loop (about 7.5 minutes cold on 2 cores) and the
+controller for MuJoCo. ``--set`` passes config overrides through (``--set tune.worlds=1024`` on
+a GPU).
 
     python -m armhand_jax.quickstart --out runs/quickstart
 """
@@ -30,7 +32,7 @@ import time
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 DEFAULT_CONFIG = os.path.join(ROOT, "configs", "ch4_regrasp.yaml")
 DEFAULT_SETTINGS = {"tune.worlds": 2, "tune.validate_worlds": 2, "tune.duration": 0.05,
-                    "tune.iterations": 12, "tune.start_scale": 0.2, "tune.learning_rate": 0.2}
+                    "tune.iterations": 12, "tune.start_scale": 0.2, "tune.learning_rate": 0.1}
 
 
 def _row(name, res):
@@ -101,8 +103,11 @@ def main(argv=None) -> int:
                    *(["--no-progress"] if args.no_progress else [])])
     if rc:
         return rc
+    # the evaluated gains with the lowest training loss (params_best), not those after the
+    # last update, which no rollout has checked
     rc = cli.main(["validate", args.config, "--params", os.path.join(tune_dir, "params.json"),
-                   "--engine", args.engine, "--out", os.path.join(args.out, "validate"), *sets])
+                   "--best", "--engine", args.engine, "--out",
+                   os.path.join(args.out, "validate"), *sets])
     if rc:
         return rc
     print(write_report(args.out, settings, time.perf_counter() - t0))
