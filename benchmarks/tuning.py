@@ -4,7 +4,8 @@ For one tuning config (its ``tune`` section: tuned params, worlds, duration, los
 three optimisers minimise the same loss from the same start on the same device:
 
 * **gradient** -- adam with clipping through the batched MJX rollout
-  (:func:`armhand_jax.tune.run`, ``jax.value_and_grad``);
+  (:func:`armhand_jax.tune.run`, ``jax.value_and_grad``), with the config's ``tune.backtrack``
+  (a rejected step is an evaluation like any other and counts its rollouts);
 * **cma_es** and **random_search** -- evosax (:func:`armhand_jax.tune.baselines.optimize`), a
   population of candidates per generation, each a batched rollout of the same worlds.
 
@@ -99,7 +100,9 @@ def main(argv=None) -> dict:
         t0 = time.perf_counter()
         r = run(loss_fn, task.start, spec, iterations=iters, seed=seed,
                 optimizer=default_optimizer(float(s["learning_rate"]), float(s["clip"])),
-                progress=not a.no_progress)
+                progress=not a.no_progress,
+                backtrack=None if s["backtrack"] is None else float(s["backtrack"]),
+                backtrack_tolerance=float(s["backtrack_tolerance"]))
         wall = time.perf_counter() - t0
         h = r.history
         steps = [x["wall_time_s"] for x in h]
@@ -110,6 +113,9 @@ def main(argv=None) -> dict:
             "first_step_s (compile)": steps[0] if steps else None,
             "step_s_median": float(np.median(steps[1:])) if len(steps) > 1 else None,
             "nonfinite_grad_iterations": int(sum(x["nonfinite_grad_entries"] > 0 for x in h)),
+            "learning_rate": float(s["learning_rate"]), "backtrack": s["backtrack"],
+            "rejected_steps": int(sum(x.get("rejected", 0) for x in h)),
+            "step_scales": [x.get("step_scale", 1.0) for x in h],
             # the best evaluated params, as the baselines report theirs (the last update is
             # never evaluated and may have stepped into divergence)
             "best_iteration": r.best_iteration,

@@ -190,3 +190,43 @@ def test_the_best_evaluated_params_are_kept_when_a_step_overshoots(tmp_path):
     np.testing.assert_allclose(float(r2.params_best["a"]), 0.1, rtol=1e-6)
     pj = json.load(open(tmp_path / "run" / "params.json"))
     assert pj["best_iteration"] == 0 and abs(pj["params_best"]["a"] - 0.1) < 1e-6
+
+
+def test_backtracking_rejects_a_step_into_divergence_and_retakes_it_shorter(tmp_path):
+    # a loss that "diverges" (a constant 1e6, zero gradient, as a batch of diverged worlds
+    # scores) beyond a = 1.2: adam at learning rate 1 from a = 0 jumps to 1 (fine), then to
+    # about 2 (diverged). Without backtracking adam's momentum carries it on through the flat
+    # diverged region; with it the step is rejected and retaken from a = 1 at half the length.
+    def loss_fn(p, key):
+        a = p["a"]
+        return jnp.where(a > 1.2, 1e6, (a - 3.0) ** 2), {}
+
+    p0, spec = {"a": jnp.asarray(0.0)}, {"a": "identity"}
+    opt = default_optimizer(1.0, 100.0)
+    plain = run(loss_fn, p0, spec, iterations=6, optimizer=opt, progress=False)
+    assert all(h["loss"] == 1e6 for h in plain.history[2:])
+    assert "rejected" not in plain.history[0]
+    bt = run(loss_fn, p0, spec, iterations=6, optimizer=opt, progress=False, backtrack=0.5)
+    h = bt.history
+    assert h[2]["rejected"] == 1 and h[2]["loss"] == 1e6 and h[2]["step_scale"] == 0.5
+    assert h[0]["rejected"] == h[1]["rejected"] == 0
+    # after the rejection every evaluated point is a finite loss below the diverged one,
+    # ending near the edge of the stable region
+    assert bt.best_loss < plain.best_loss
+    assert 1.0 < float(bt.params_best["a"]) <= 1.2
+    # the retaken step starts from the best params: their evaluated losses are finite again
+    assert any(x["loss"] < 1e6 for x in h[3:])
+    # killed after the rejection and resumed, the same history as the uninterrupted run
+    d = str(tmp_path / "run")
+    run(loss_fn, p0, spec, iterations=6, optimizer=opt, out_dir=d, checkpoint_every=1,
+        stop_after=3, progress=False, backtrack=0.5)
+    r2 = run(loss_fn, p0, spec, iterations=6, optimizer=opt, out_dir=d, checkpoint_every=1,
+             resume=True, progress=False, backtrack=0.5)
+    assert [x["loss"] for x in r2.history] == [x["loss"] for x in h]
+    assert [x["step_scale"] for x in r2.history] == [x["step_scale"] for x in h]
+
+
+def test_backtrack_factor_outside_the_unit_interval_is_refused():
+    with pytest.raises(ConfigError, match="backtrack"):
+        run(lambda p, k: (jnp.sum(p["a"] ** 2), {}), {"a": jnp.asarray(1.0)},
+            {"a": "identity"}, iterations=1, progress=False, backtrack=1.5)

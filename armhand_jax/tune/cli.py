@@ -100,7 +100,9 @@ def _tune(args) -> int:
               seed=int(s["seed"]),
               optimizer=default_optimizer(float(s["learning_rate"]), float(s["clip"])),
               out_dir=out, checkpoint_every=int(s["checkpoint_every"]), resume=args.resume,
-              progress=not args.no_progress, temperature=task.schedule())
+              progress=not args.no_progress, temperature=task.schedule(),
+              backtrack=None if s["backtrack"] is None else float(s["backtrack"]),
+              backtrack_tolerance=float(s["backtrack_tolerance"]))
     wall = time.perf_counter() - t0
     with open(os.path.join(out, "params.json")) as f:
         pj = json.load(f)

@@ -13,8 +13,16 @@ optimises the unconstrained leaves of :mod:`armhand_jax.tune.transforms`:
   are kept as ``params_best`` with their iteration: a per-iteration loss is that of the params
   going in, so the last update is never evaluated, and a step into divergence (every world
   diverged, the loss at ``tune.diverged_loss``) leaves the best params behind it;
+- with ``backtrack`` (a factor in (0, 1)), a step that made things worse — an evaluated loss
+  that is not finite or above ``(1 + backtrack_tolerance)`` times the best loss so far, as a step
+  into divergence is — is rejected: the loop returns to the best params and the optimizer
+  state they had, scales the step by ``backtrack`` (cumulatively; accepted steps keep the scale),
+  and takes the step from there again with the gradient evaluated there. The rejected
+  evaluation stays in the history (``rejected``: 1, with the ``step_scale`` in force), so the
+  count of rollouts is honest. Without it (the default) every step is taken;
 - every ``checkpoint_every`` iterations the whole state (iteration, params, optimizer state,
-  history) is written atomically to ``out_dir/checkpoint.pkl``; ``resume=True`` continues from it
+  history, best params with their optimizer state and gradient, step scale) is written
+  atomically to ``out_dir/checkpoint.pkl``; ``resume=True`` continues from it
   to the same result as an uninterrupted run (a killed run loses at most the iterations since
   its last checkpoint).
 """
@@ -104,6 +112,8 @@ def run(
     progress: bool = True,
     stop_after: int | None = None,
     temperature: Callable[[int], float] | None = None,
+    backtrack: float | None = None,
+    backtrack_tolerance: float = 1.0,
 ) -> TuneResult:
     """Tune ``params0`` for ``iterations`` steps of ``optimizer`` (default adam + clipping).
 
@@ -123,12 +133,17 @@ def run(
         raise ConfigError(f"tune.iterations must be >= 0, got {iterations}")
     if checkpoint_every < 1:
         raise ConfigError(f"tune.checkpoint_every must be >= 1, got {checkpoint_every}")
+    if backtrack is not None and not 0.0 < backtrack < 1.0:
+        raise ConfigError(f"tune.backtrack must be in (0, 1) or null, got {backtrack}")
+    if not backtrack_tolerance >= 0.0:
+        raise ConfigError(f"tune.backtrack_tolerance must be >= 0, got {backtrack_tolerance}")
     opt = optimizer or default_optimizer()
     raw = unconstrain(params0, transform_spec)
     opt_state = opt.init(raw)
     history: list[dict] = []
     start, resumed = 0, None
     best_raw, best_it, best_loss = raw, None, float("inf")
+    best_state, best_grads, step_scale = opt_state, None, 1.0
     ckpt_path = os.path.join(out_dir, CHECKPOINT) if out_dir else None
     if out_dir:
         os.makedirs(out_dir, exist_ok=True)
@@ -148,6 +163,11 @@ def run(
         if ck.get("best_iteration") is not None:
             best_raw = jax.tree.map(jnp.asarray, ck["best_raw"])
             best_it, best_loss = ck["best_iteration"], ck["best_loss"]
+        if ck.get("best_opt_state") is not None:
+            best_state = jax.tree.map(jnp.asarray, ck["best_opt_state"])
+        if ck.get("best_grads") is not None:
+            best_grads = jax.tree.map(jnp.asarray, ck["best_grads"])
+        step_scale = float(ck.get("step_scale", 1.0))
 
     def objective(raw_p, key, T):
         if temperature is None:
@@ -156,13 +176,22 @@ def run(
 
     grad_fn = jax.jit(jax.value_and_grad(objective, has_aux=True))
 
-    @jax.jit
-    def apply(raw_p, opt_state, grads, loss):
+    def clean(grads):
         finite = jax.tree.map(jnp.isfinite, grads)
         n_bad = sum(jnp.sum(~f) for f in jax.tree.leaves(finite))
         grads = jax.tree.map(lambda g, f: jnp.where(f, g, 0.0), grads, finite)
-        gnorm = optax.tree_utils.tree_norm(grads)
+        return grads, optax.tree_utils.tree_norm(grads), n_bad
+
+    @jax.jit
+    def grad_stats(grads):
+        _, gnorm, n_bad = clean(grads)
+        return gnorm, n_bad
+
+    @jax.jit
+    def apply(raw_p, opt_state, grads, loss, scale):  # loss, scale: Python floats (weak types)
+        grads, gnorm, n_bad = clean(grads)
         updates, new_state = opt.update(grads, opt_state, raw_p)
+        updates = jax.tree.map(lambda u: scale * u, updates)
         new_raw = optax.apply_updates(raw_p, updates)
         ok = jnp.isfinite(loss)
         new_raw = jax.tree.map(lambda a, b: jnp.where(ok, a, b), new_raw, raw_p)
@@ -175,7 +204,9 @@ def run(
         payload = pickle.dumps({"iteration": it, "seed": seed, "raw": _to_host(raw),
                                 "opt_state": _to_host(opt_state), "history": history,
                                 "best_raw": _to_host(best_raw), "best_iteration": best_it,
-                                "best_loss": best_loss})
+                                "best_loss": best_loss, "best_opt_state": _to_host(best_state),
+                                "best_grads": None if best_grads is None
+                                else _to_host(best_grads), "step_scale": step_scale})
         _atomic_write(ckpt_path, payload)
 
     base = jax.random.PRNGKey(seed)
@@ -190,12 +221,25 @@ def run(
         key = jax.random.fold_in(base, it)
         T = 0.0 if temperature is None else float(temperature(it))
         (loss, aux), grads = grad_fn(raw, key, jnp.asarray(T))
-        if np.isfinite(float(loss)) and float(loss) < best_loss:  # the params evaluated
-            best_raw, best_it, best_loss = raw, it, float(loss)
-        raw, opt_state, gnorm, n_bad = apply(raw, opt_state, grads, loss)
-        loss = float(loss)
+        lv = float(loss)
+        rejected = (backtrack is not None and best_grads is not None
+                    and (not np.isfinite(lv) or lv > (1.0 + backtrack_tolerance) * best_loss))
+        if rejected:  # back to the best params and their optimizer state, a shorter step
+            step_scale *= backtrack
+            raw, opt_state, _, _ = apply(best_raw, best_state, best_grads, best_loss,
+                                         step_scale)
+            gnorm, n_bad = grad_stats(grads)  # of the rejected evaluation, for the record
+        else:
+            if np.isfinite(lv) and lv < best_loss:  # the params evaluated
+                best_raw, best_it, best_loss = raw, it, lv
+                best_state, best_grads = opt_state, grads
+            raw, opt_state, gnorm, n_bad = apply(raw, opt_state, grads, lv, step_scale)
+        loss = lv
         rec = {"iteration": it, "loss": loss, "grad_norm": float(gnorm),
                "nonfinite_grad_entries": int(n_bad), "wall_time_s": time.perf_counter() - t0}
+        if backtrack is not None:
+            rec["rejected"] = int(rejected)
+            rec["step_scale"] = step_scale
         if temperature is not None:
             rec["temperature"] = T
         rec.update({k: float(v) for k, v in aux.items()})

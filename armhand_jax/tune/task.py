@@ -11,6 +11,9 @@ The ``tune`` section of a config (all keys optional; defaults in :data:`TUNE_DEF
       iterations: 50
       learning_rate: 0.05     # adam on the controller's unconstrained params (log gains)
       clip: 1.0               # global-norm gradient clipping
+      backtrack: 0.5          # a step whose loss is not finite or over (1 + backtrack_tolerance)
+      backtrack_tolerance: 1.0  # times the best is rejected and retaken from the best params
+                              # at this factor of the step (tune.loop.run); null: never
       checkpoint_every: 5
       seed: 0                 # training worlds and noise; held-out validation uses seed + 1000
       validate_worlds: 4
@@ -98,6 +101,8 @@ TUNE_DEFAULTS: dict = {
     "iterations": 50,
     "learning_rate": 0.05,
     "clip": 1.0,
+    "backtrack": 0.5,         # reject a failed step, retake it this much shorter (null: never)
+    "backtrack_tolerance": 1.0,  # a loss over (1 + this) x the best is a failed step
     "checkpoint_every": 5,
     "seed": 0,
     "validate_worlds": 4,
@@ -180,6 +185,13 @@ def tune_settings(cfg) -> dict:
     for k in ("duration", "learning_rate", "clip", "start_scale"):
         if isinstance(out[k], bool) or not isinstance(out[k], int | float) or not out[k] > 0:
             raise ConfigError(f"tune.{k}: expected a positive number, got {out[k]!r}")
+    b = out["backtrack"]
+    if b is not None and (isinstance(b, bool) or not isinstance(b, int | float)
+                          or not 0.0 < b < 1.0):
+        raise ConfigError(f"tune.backtrack: expected a factor in (0, 1) or null, got {b!r}")
+    bt = out["backtrack_tolerance"]
+    if isinstance(bt, bool) or not isinstance(bt, int | float) or not bt >= 0.0:
+        raise ConfigError(f"tune.backtrack_tolerance: expected a non-negative number, got {bt!r}")
     d = out["diverged_loss"]
     if d is not None and (isinstance(d, bool) or not isinstance(d, int | float)
                           or not math.isfinite(d) or d < 0):
