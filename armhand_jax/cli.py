@@ -48,6 +48,7 @@ EXTERNAL_COMMANDS: dict[str, str] = {
     "demo": "armhand_jax.demo:main",
     "tune": "armhand_jax.tune.cli:main",
     "validate": "armhand_jax.tune.cli:validate_main",
+    "tune-plan": "armhand_jax.tune.plan:main",
 }
 
 

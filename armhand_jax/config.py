@@ -85,6 +85,7 @@ DEFAULTS: dict = {
     "thesis_controller": OPEN,
     "task": OPEN,
     "tune": OPEN,
+    "tune_plan": OPEN,
     "output": {"dir": "runs/default", "log_every": 10, "plots": True},
 }
 

@@ -94,11 +94,11 @@ tune:
   # (armhand_jax.tune). The gains are held as logs (value = exp(raw)), so adam moves them by
   # factors. K_P, K_D: the operational rows [x, y, z, rx, ry, rz], shared by the four fingers
   # (a planar finger uses x, z and, with 3 joints, ry); k_F, k_I: one per finger.
-  # Not tuned: the planner's K_o, k_t, k_grad, the supervisor's C-bar, C-underbar, mu
-  # ((3.12), (3.16), (3.17)) and the dead zones of (3.38), (3.42) are leaves of the params
-  # (planner.*), but the plan (3.20) is computed once and played back (plan_dt, duration
-  # above): they cannot change a rollout, and `armhand tune` refuses them (set plan_dt and
-  # duration to null to run the planner inside the loop, at 10 kHz).
+  # Not tuned here: the planner's K_o, k_t, k_grad, the supervisor's C-bar, C-underbar, mu
+  # ((3.12), (3.16), (3.17)) are leaves of the params (planner.*), but the plan (3.20) is
+  # computed once and played back (plan_dt, duration above): they cannot change a rollout, and
+  # `armhand tune` refuses them (set plan_dt and duration to null to run the planner inside the
+  # loop, at 10 kHz). They are tuned on the plan by `armhand tune-plan` (tune_plan below).
   params: [gains.K_P, gains.K_D, gains.k_F, gains.k_I]
   start_scale: 1.0
   worlds: 1             # no randomize section: every world is the nominal plant
@@ -135,3 +135,27 @@ tune:
   # (A.29) by factors of about 2e7 and 2e5; the weight 0.02 makes it about 11, the size of the
   # force and pose terms.
   theorem1: {weight: 0.02, Phi: 0.01, k_n: 0.0, delta: 0.05, rhos: null}
+
+tune_plan:
+  # Gradient tuning of the planner on its plan (`armhand tune-plan`, armhand_jax.tune.plan):
+  # the supervisor's removal / reinsertion thresholds C-bar (3.12), C-underbar (3.16) and rate
+  # mu (3.17), the CLIK gain K_o (3.6), the task gains k_t (3.7) and k_grad (3.10), through the
+  # relaxed switches (armhand_jax.planner.relax) at a temperature annealed over the run;
+  # validated on the hard plan (the thesis's logic). The plan does not read the plant, so there
+  # is no batch of worlds. Each loss term is 1 on the start's hard plan.
+  params: [K_o, k_t, k_grad, cost_high, cost_low, mu]
+  start_scale: 1.0
+  duration: 1.0         # s of plan at plan_dt = 1 ms (a CPU size; the case study plans 4 s)
+  iterations: 10
+  learning_rate: 0.1    # adam on the log values: about 10 % per iteration
+  clip: 1.0
+  backtrack: 0.5
+  backtrack_tolerance: 1.0
+  checkpoint_every: 1
+  seed: 0
+  temperature: {start: 0.3, end: 0.01, schedule: geometric}
+  loss:
+    object: 1.0               # mean |e~_o|^2, the object poses through the fingers (3.4)
+    tasks: [1.0, 1.0, 1.0]    # eps_m (3.35), sigma_s (3.38), sigma_w (3.42)
+    constraint: 1.0           # mean C_Sigma (3.9): joint limits (3.44), collisions (3.46)
+    effort: 0.1               # mean qdot~^T W qdot~ (W of 3.2.4)

@@ -230,3 +230,16 @@ def test_backtrack_factor_outside_the_unit_interval_is_refused():
     with pytest.raises(ConfigError, match="backtrack"):
         run(lambda p, k: (jnp.sum(p["a"] ** 2), {}), {"a": jnp.asarray(1.0)},
             {"a": "identity"}, iterations=1, progress=False, backtrack=1.5)
+
+
+def test_a_weakly_typed_start_traces_the_gradient_once():
+    # a start made from Python floats is weakly typed; the first update returns strong arrays,
+    # which, without the loop's cast, re-traced (on a real rollout: re-compiled) the gradient
+    traces = []
+
+    def loss_fn(p, key):
+        traces.append(1)
+        return jnp.sum((p["a"] - 2.0) ** 2), {}
+
+    run(loss_fn, {"a": jnp.asarray(0.5)}, {"a": "identity"}, iterations=4, progress=False)
+    assert len(traces) == 1

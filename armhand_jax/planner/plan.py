@@ -164,10 +164,16 @@ def plan(
     dt: float,
     steps: int,
     t0: float = 0.0,
+    remat: bool = False,
 ) -> tuple[PlannerState, PlannerOutput]:
-    """Run :func:`planner_step` ``steps`` times in ``lax.scan``; outputs stacked over time."""
+    """Run :func:`planner_step` ``steps`` times in ``lax.scan``; outputs stacked over time.
+    ``remat``: recompute each step in the backward pass (``jax.checkpoint``) instead of storing
+    its intermediates, so the gradient of a long plan fits in memory."""
 
     def body(s, k):
         return planner_step(model, params, s, t0 + k * dt, dt)
+
+    if remat:
+        body = jax.checkpoint(body)
 
     return jax.lax.scan(body, state, jnp.arange(steps))

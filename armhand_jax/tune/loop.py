@@ -138,7 +138,10 @@ def run(
     if not backtrack_tolerance >= 0.0:
         raise ConfigError(f"tune.backtrack_tolerance must be >= 0, got {backtrack_tolerance}")
     opt = optimizer or default_optimizer()
-    raw = unconstrain(params0, transform_spec)
+    # strongly typed leaves: an update returns strong arrays, and a weakly typed start (a leaf
+    # made from a Python float) would make the second iteration compile the gradient again
+    raw = jax.tree.map(lambda x: jnp.asarray(x, dtype=jnp.asarray(x).dtype),
+                       unconstrain(params0, transform_spec))
     opt_state = opt.init(raw)
     history: list[dict] = []
     start, resumed = 0, None
