@@ -8,8 +8,20 @@
 # 90 mm below the start and pulls 450 N at t = 0, far beyond what 10 N grasp forces hold (the
 # run diverges at 0.07 s; unilateral: false gives it). The surface is frictionless: K_e,x is
 # not applied (with it, anchored at x_r = 0, the 50 mm horizontal motion would meet 250 N).
-# Impedance prediction at rest (cases/ch4.py): K_e K_p / (K_e + K_p) (z_r - z_od) =
-# 833 N/m * 10 mm = 8.3 N, with a position error of 8.3 mm.
+# Impedance prediction at rest (cases/ch4.py): K_e (K_p (z_r - z_od) + dm g) / (K_e + K_p) =
+# 833 N/m * 10 mm + 5/6 * 0.49 N = 8.33 + 0.41 = 8.75 N, position error 8.25 mm; dm g = 0.49 N
+# is the weight the controller's 95 % nominal object mass leaves to K_p (exact model: 8.33 N).
+# Each newton of unmodelled vertical force on the object moves h_e by 5/6 N (0.17 mm of
+# height). Measured (CPU MuJoCo, final 0.4 s): this config 10.19 N, but not at rest: finger 1
+# loses its force after the motion stops (contact lost at 3.94 s), the object slides in +x.
+# Frictionless pads (settled): 9.76 N; without noise 9.74 N; without the nominal mismatch
+# 8.77 N; neither 8.70 N (4 % above 8.33 N). The mismatch adds 1.04 N (0.41 N of it the weight
+# term above). The rest is force the fingers apply but the controller does not see: after the
+# motion the pad axes of fingers 1, 2 (4) stand 46-63 deg (18-24 deg) off the contact normal,
+# and a pad measures only its axial component k dl = f_n cos(angle), 3.4-6.4 N below the
+# plant's contact normal force for fingers 1 and 2; the real vertical finger force differs from
+# the pad-based one by +0.34 N (exact model) / -0.81 N (mismatch), and the pad-measured
+# normal-force errors stay at 0.6-1.9 N.
 world:
   name: planar
   object: ellipse
@@ -24,8 +36,9 @@ world:
     # Pad-object Coulomb friction. The thesis's contact model has "a constant static and a
     # viscous term" it does not quantify; the controller measures normal forces only, so
     # friction is an unmodelled disturbance of the sliding fingers. Regrasp (noise and nominal
-    # mismatch on, 3 s, CPU MuJoCo): mu = 0: force error 0.31 N; 0.1: 1.27 N, object within
-    # 3.6 mm; 0.5 (the world's default): diverges at 1.9 s.
+    # mismatch on, 3 s, CPU MuJoCo): mu = 0: force error 0.30 N; 0.1: 1.42 N (a stick-slip
+    # oscillation of the pads, see ch4_regrasp.yaml), object within 3.6 mm; 0.5 (the world's
+    # default): diverges at 1.9 s.
     friction: 0.1
     grasp:
       # the optimal (symmetric) contacts: sum of normals and of moments vanish, U = 0
@@ -96,7 +109,8 @@ controller:
     # rad limit and joint 4 goes straight at 2.8-3.2 s, the finger lets go and the run diverges
     # (downward motion, CPU MuJoCo). Stiff fingers (2500 1/s^2, critically damped with K_q0 =
     # 100) and soft arms (25) make the arms carry the object: arm joints move by up to 1 rad,
-    # finger joints by at most 0.66 rad (finger 1's distal joint), and the grasp holds 4 s.
+    # finger joints by at most 0.66 rad (finger 1's distal joint), and the grasp holds until
+    # finger 1 lets go at 3.94 s (a 6 s run diverges at 4.19 s).
     null_stiffness: [25, 25, 2500, 2500, 2500, 2500, 2500, 25, 25, 2500, 2500, 2500, 2500, 2500]
     # The joint-limit cost (3.44) of 3.2.4 (+-1.6 rad, k_j = 2, delta = 2.2) in the null space,
     # k_nabla of (3.10): with the soft arms, arm 2's elbow (joint 9) otherwise runs into its
@@ -125,7 +139,7 @@ controller:
     # within 0.3-0.7 s after the motion stops, the object slides 5-8 mm in +x and the grasp is
     # lost before 4 s (also with pad friction 0, or a pseudo-inverse damping of 0.01);
     # following the measured object twist (follow_object: measured) removes the fingers'
-    # damping of the object and diverges at 2.5 s. Kept off: the grasp holds for 4 s.
+    # damping of the object and diverges at 2.5 s. Kept off: the grasp holds until 3.94 s.
     follow_object: false
     trajectory:               # the task's motion, for the controller (4.2.2)
       displacement: [0.05, -0.10, 0.0]   # downward, see ch4_object_motion.yaml

@@ -23,8 +23,9 @@ world:
     # Pad-object Coulomb friction. The thesis's contact model has "a constant static and a
     # viscous term" it does not quantify; the controller measures normal forces only, so
     # friction is an unmodelled disturbance of the sliding fingers. Regrasp (noise and nominal
-    # mismatch on, 3 s, CPU MuJoCo): mu = 0: force error 0.31 N; 0.1: 1.27 N, object within
-    # 3.6 mm; 0.5 (the world's default): diverges at 1.9 s.
+    # mismatch on, 3 s, CPU MuJoCo): mu = 0: force error 0.30 N; 0.1: 1.42 N (a stick-slip
+    # oscillation of the pads, see ch4_regrasp.yaml), object within 3.6 mm; 0.5 (the world's
+    # default): diverges at 1.9 s.
     friction: 0.1
     grasp:
       # the optimal (symmetric) contacts: sum of normals and of moments vanish, U = 0

@@ -16,8 +16,20 @@ world:
     # Pad-object Coulomb friction. The thesis's contact model has "a constant static and a
     # viscous term" it does not quantify; the controller measures normal forces only, so
     # friction is an unmodelled disturbance of the sliding fingers. Regrasp (noise and nominal
-    # mismatch on, 3 s, CPU MuJoCo): mu = 0: force error 0.31 N; 0.1: 1.27 N, object within
+    # mismatch on, 3 s, CPU MuJoCo): mu = 0: force error 0.30 N; 0.1: 1.42 N, object within
     # 3.6 mm; 0.5 (the world's default): diverges at 1.9 s.
+    # The 1.42 N at mu = 0.1 is not a bias but a friction-induced stick-slip oscillation of the
+    # pads: over the last 0.3 s the signed errors average 0.07-0.24 N while their standard
+    # deviations are 1.2-2.2 N (the metric averages |f_nd - f_n|); the pads slip to and fro at
+    # 30-50 mm/s rms, stuck only 20-40 % of the time, the pad contact force swings with a std
+    # of 10-16 N (the pad spring filters that to +-1-2 N) and the object shakes at 0.7-0.9
+    # rad/s rms (mu = 0: 0.06). Noise off 1.06 N, nominal mismatch off 1.36 N, both off 1.85 N;
+    # the exact ellipsoid primitive instead of the 128-facet prism 1.51 N; 50 solver iterations
+    # instead of 4 halve it (0.71 N, an oscillation at 71 Hz remains). No controller gain
+    # removes it: K_v halved 1.83 N, K_d = 1800 1.99 N, K_pf = 400 1.52 N, k_fgrad = 3 2.29 N.
+    # At mu = 0 the 0.30 N is a steady bias of the proportional force loop against the
+    # nominal mismatch (finger 4: mean 0.30 N, std 0.03 N); mismatch off: 0.105 N; noise and
+    # mismatch off: 0.10 N.
     friction: 0.1
     grasp:
       # non-optimal contacts (parametric angle theta of c = (a cos theta, 0, b sin theta)):

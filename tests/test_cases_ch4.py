@@ -156,6 +156,41 @@ def test_unilateral_environment_pushes_only_below_the_surface_and_has_no_horizon
     assert h == pytest.approx([-250.0, 50.0])
 
 
+def test_prediction_includes_the_weight_the_nominal_object_mass_leaves_out():
+    """With the 95 % nominal object mass of 4.2 the controller's g_o holds 0.95 m g, so at
+    rest K_p (p_od - p_o) + K_e (x_r - p_o) + f_u = 0 with f_u = (m - m_nominal) g; the
+    evaluator reads both masses and g from the setup and predicts h_e at that rest point."""
+    from types import SimpleNamespace as NS
+
+    K_e, x_r, K_p = np.array([5000.0, 5000.0, 0.0]), np.array([0.0, 0.06, 0.0]), 1000.0
+    g = np.array([0.0, 0.0, -9.81])
+    body = lambda mass: NS(body_mass=np.array([0.0, mass]), body_ipos=np.zeros((2, 3)),  # noqa: E731
+                           opt=NS(gravity=g))
+    setup = NS(world=NS(system=NS(mj_model=body(1.0), object_body_id=1)),
+               nominal=NS(model=body(0.95), mj_model=body(1.0)), randomize=None)
+    f_u = ch4.uncompensated_weight(setup)
+    assert f_u == pytest.approx([0.0, -0.05 * 9.81])
+    z_od = 0.05
+    z_o = (K_p * z_od + K_e[1] * x_r[1] + f_u[1]) / (K_p + K_e[1])
+    traj = _synthetic(W=1)
+    traj["info.p_od"][0, :, 0], traj["info.p_od"][0, :, 2] = 0.05, z_od
+    traj["object_pos"][0, :, 0], traj["object_pos"][0, :, 2] = 0.05, z_o
+    cfg = _cfg("environment", environment={"stiffness": K_e.tolist(), "rest": x_r.tolist(),
+                                           "unilateral": True})
+    cfg["controller"]["params"]["K_p"] = K_p
+    w = ch4.evaluate(cfg, traj, setup)["worlds"][0]
+    h_z = K_e[1] * (x_r[1] - z_o)
+    assert h_z == pytest.approx(5000 * 1000 / 6000 * 0.01 + 5 / 6 * 0.05 * 9.81)
+    assert w["interaction_force_predicted_xz_N"] == pytest.approx([0.0, h_z])
+    assert w["interaction_force_rel_error"] == pytest.approx(0.0, abs=1e-9)
+    assert w["interaction_force_predicted_exact_model_N"] == pytest.approx(5000 / 6 * 0.01)
+    assert w["object_weight_uncompensated_xz_N"] == pytest.approx(list(f_u))
+    # without a setup (or for a randomized plant) nothing is known: the exact-model prediction
+    assert ch4.uncompensated_weight(None) == pytest.approx([0.0, 0.0])
+    assert ch4.uncompensated_weight(NS(**{**vars(setup), "randomize": object()})) == \
+        pytest.approx([0.0, 0.0])
+
+
 def test_unknown_case_names_the_valid_ones():
     from armhand_jax.errors import ConfigError
 

@@ -21,12 +21,16 @@ worlds as the worst world: max of errors, costs and forces, any of the flags):
   x_r from ``world.params.environment``; with ``unilateral`` the one-sided frictionless surface
   at z_r, h_e = [0, K_e,z max(z_r - z_o, 0)], :func:`interaction_force`),
   ``interaction_force_final_N`` = |h_e| (x, z) averaged
-  over the last 10 %, and what the impedance (4.2) predicts at rest with exact force tracking:
-  h_Delta = h_e, K_p (p_od - p_o) = -K_e (p_o - x_r), so p_o = (K_p p_od + K_e x_r) / (K_p + K_e)
-  and h_e = K_e K_p / (K_p + K_e) (x_r - p_od) per axis (for the surface: its z entry while
-  z_od < z_r, else zero) (``interaction_force_predicted_N``,
-  with p_od the planned final position (start + ``controller.params.trajectory.
-  displacement``, else the last logged p_od) and K_p the controller's ``params.K_p``).
+  over the last 10 %, and what the impedance (4.2) predicts at rest with exact force tracking
+  (``interaction_force_predicted_N``): K_p (p_od - p_o) + K_e (x_r - p_o) + f_u = 0, so
+  p_o = (K_p p_od + K_e x_r + f_u) / (K_p + K_e) and h_e = K_e (K_p (x_r - p_od) - f_u) /
+  (K_p + K_e) per axis (for the surface: its z entry where positive, else zero), with p_od the
+  planned final position (start + ``controller.params.trajectory.displacement``, else the last
+  logged p_od), K_p the controller's ``params.K_p`` and f_u = (m_o - m_o,nominal) g the weight
+  that the controller's nominal object mass leaves uncompensated (4.2: 95 %, f_u,z = -0.49 N,
+  which adds K_e / (K_p + K_e) 0.49 N to h_e; ``object_weight_uncompensated_xz_N``;
+  :func:`uncompensated_weight`). ``interaction_force_predicted_exact_model_N``: the same with
+  f_u = 0 (the prediction of an exact object model, K_e K_p / (K_p + K_e) (x_r - p_od)).
 
 Plots mirroring Figs. 4.4-4.10: normal-force errors (fingers 1, 2 / 3, 4), object position and
 orientation errors, virtual forces and U, normal forces, and for the environment the
@@ -139,17 +143,49 @@ def interaction_force(p: np.ndarray, K_e: np.ndarray, x_r: np.ndarray,
 
 
 def predicted_interaction_force(K_p: np.ndarray, K_e: np.ndarray, p_od: np.ndarray,
-                                x_r: np.ndarray, unilateral: bool = False) -> np.ndarray:
-    """Steady interaction force h_e (2,) (x, z) of the impedance (4.2) against (4.10):
-    K_e K_p / (K_p + K_e) (x_r - p_od), per axis; K_p, K_e, p_od, x_r: (2,). For the
-    ``unilateral`` surface: the z entry where p_od lies below the surface (z_od < z_r, so the
-    object presses on it at rest), zero otherwise, and no x entry."""
+                                x_r: np.ndarray, unilateral: bool = False,
+                                uncompensated_force: np.ndarray | None = None) -> np.ndarray:
+    """Steady interaction force h_e (2,) (x, z) of the impedance (4.2) against (4.10), per axis:
+
+        h_e = K_e (K_p (x_r - p_od) - f_u) / (K_p + K_e),
+
+    the rest point of K_p (p_od - p_o) + K_e (x_r - p_o) + f_u = 0 with exact force tracking.
+    f_u (``uncompensated_force``, (2,), default zero) is a static force on the object that the
+    controller's model leaves out: with the nominal-model mismatch of 4.2 the gravity term g_o
+    of (4.1) holds only the nominal weight, so f_u = (m_o - m_o,nominal) g (z entry -0.49 N for
+    the 95 % object mass; :func:`uncompensated_weight`). With f_u = 0 it is K_e K_p / (K_p +
+    K_e) (x_r - p_od). K_p, K_e, p_od, x_r: (2,). For the ``unilateral`` surface: the z entry
+    where it is positive (the object rests below the surface and presses on it), zero
+    otherwise, and no x entry."""
     K_p, K_e = np.asarray(K_p, float), np.asarray(K_e, float)
-    k = np.where(K_p + K_e > 0, K_p * K_e / np.where(K_p + K_e > 0, K_p + K_e, 1.0), 0.0)
-    h = k * (np.asarray(x_r, float) - np.asarray(p_od, float))
+    f_u = np.zeros(2) if uncompensated_force is None else np.asarray(uncompensated_force, float)
+    den = np.where(K_p + K_e > 0, K_p + K_e, 1.0)
+    h = np.where(K_p + K_e > 0,
+                 K_e * (K_p * (np.asarray(x_r, float) - np.asarray(p_od, float)) - f_u) / den,
+                 0.0)
     if unilateral:
         h = np.array([0.0, max(float(h[1]), 0.0)])
     return h
+
+
+def uncompensated_weight(setup) -> np.ndarray:
+    """(m_o - m_o,nominal) g (2,) (x, z), N: the part of the object's weight that the
+    controller's gravity term g_o of (4.1) does not hold (plant mass minus the mass of the
+    controller's nominal model ``setup.nominal.model``, times the plant's gravity; zero
+    without a setup, or for a randomized plant whose per-world masses the evaluator does not
+    see)."""
+    try:
+        ob = int(setup.world.system.object_body_id)
+        m = setup.world.system.mj_model
+        # the controller's masses are those of its (MJX) model, which carries the mismatch
+        # (the nominal System keeps the plant's mj_model for its structure)
+        dm = float(m.body_mass[ob]) - float(np.asarray(setup.nominal.model.body_mass)[ob])
+        g = np.asarray(m.opt.gravity, float)
+    except (AttributeError, TypeError, IndexError):
+        return np.zeros(2)
+    if getattr(setup, "randomize", None) is not None:
+        return np.zeros(2)
+    return dm * g[[0, 2]]
 
 
 def _pose_errors(traj: Mapping, w: int, ipos: np.ndarray) -> tuple:
@@ -175,10 +211,12 @@ def _pose_errors(traj: Mapping, w: int, ipos: np.ndarray) -> tuple:
 def world_metrics(traj: Mapping, w: int, case: str, ipos: np.ndarray | None = None,
                   K_e: np.ndarray | None = None, x_r: np.ndarray | None = None,
                   K_p: np.ndarray | None = None, p_od_final: np.ndarray | None = None,
-                  unilateral: bool = False) -> dict:
+                  unilateral: bool = False, uncompensated_force: np.ndarray | None = None
+                  ) -> dict:
     """Metrics of world ``w`` of a trajectory dict (see the module docstring).
     ``p_od_final`` (2,): the planned final (x, z) of the object for the interaction-force
-    prediction (default: the last logged p_od, which a diverged run freezes early)."""
+    prediction (default: the last logged p_od, which a diverged run freezes early);
+    ``uncompensated_force`` (2,): the f_u of :func:`predicted_interaction_force`."""
     t = np.asarray(traj["t"])
     T = t.shape[0]
     fin = _final_slice(T)
@@ -215,12 +253,17 @@ def world_metrics(traj: Mapping, w: int, case: str, ipos: np.ndarray | None = No
         h_e = interaction_force(cog[:, [0, 2]], K, xr, unilateral)   # (T, 2) x, z
         hn = np.linalg.norm(h_e, axis=1)
         p_end = p_od[-1, [0, 2]] if p_od_final is None else np.asarray(p_od_final, float)
-        pred = predicted_interaction_force(np.asarray(K_p, float), K, p_end, xr, unilateral)
+        f_u = np.zeros(2) if uncompensated_force is None else np.asarray(uncompensated_force,
+                                                                          float)
+        pred = predicted_interaction_force(np.asarray(K_p, float), K, p_end, xr, unilateral, f_u)
+        pred0 = predicted_interaction_force(np.asarray(K_p, float), K, p_end, xr, unilateral)
         out.update(
             interaction_force_final_N=float(hn[fin].mean()),
             interaction_force_final_xz_N=[float(v) for v in h_e[fin].mean(axis=0)],
             interaction_force_predicted_N=float(np.linalg.norm(pred)),
             interaction_force_predicted_xz_N=[float(v) for v in pred],
+            interaction_force_predicted_exact_model_N=float(np.linalg.norm(pred0)),
+            object_weight_uncompensated_xz_N=[float(v) for v in f_u],
             interaction_force_max_N=float(hn.max()),
         )
         out["interaction_force_rel_error"] = (
@@ -282,8 +325,9 @@ def evaluate(cfg, traj: Mapping, setup) -> dict:
         p0 = np.asarray(traj["info.p_od"], float)[:, 0][:, [0, 2]]
         p_end = p0 + (disp[:2] if disp.shape == (3,) else disp[[0, 2]])
     uni = case == "environment" and environment_unilateral(cfg)
+    f_u = uncompensated_weight(setup) if case == "environment" else None
     worlds = [world_metrics(traj, w, case, ipos, K_e, x_r, K_p,
-                            None if p_end is None else p_end[w], uni) for w in range(W)]
+                            None if p_end is None else p_end[w], uni, f_u) for w in range(W)]
     for w in worlds:
         w["aims"] = aims(case, w)
     summary = _summarise([{k: v for k, v in w.items() if k != "aims"} for w in worlds])
