@@ -158,4 +158,7 @@ tune_plan:
     object: 1.0               # mean |e~_o|^2, the object poses through the fingers (3.4)
     tasks: [1.0, 1.0, 1.0]    # eps_m (3.35), sigma_s (3.38), sigma_w (3.42)
     constraint: 1.0           # mean C_Sigma (3.9): joint limits (3.44), collisions (3.46)
-    effort: 0.1               # mean qdot~^T W qdot~ (W of 3.2.4)
+    # mean qdot~^T W qdot~ (W of 3.2.4). At 0.1 the tuned plan (the same loss otherwise) made
+    # the object drift 8.0 mm in the first second of closed loop (CPU MuJoCo; start: 4.7 mm),
+    # at 1 it drifts 5.4 mm and ends 2.1 mm off (start: 3.2 mm); benchmarks/RESULTS.md
+    effort: 1.0

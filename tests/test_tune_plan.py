@@ -40,7 +40,7 @@ def test_settings_errors_name_the_key_and_the_valid_options():
     with pytest.raises(ConfigError, match=r"tune_plan.loss.tasks\[1\]: expected a non-negative"):
         plan_tune_settings({"tune_plan": {"loss": {"tasks": [1.0, -1.0, 1.0]}}})
     s = plan_tune_settings({"tune_plan": {"params": ["mu"], "iterations": 2}})
-    assert s["params"] == ["mu"] and s["iterations"] == 2 and s["loss"]["effort"] == 0.1
+    assert s["params"] == ["mu"] and s["iterations"] == 2 and s["loss"]["effort"] == 1.0
 
 
 def test_values_round_trip_and_the_reinsertion_threshold_stays_below_the_removal_one():
@@ -71,7 +71,8 @@ def test_tuning_the_toy_planner_lowers_its_hard_plan_loss():
     the gradient w.r.t. every tuned value is finite and nonzero at the start."""
     _, soft = _toy_models()
     pp = _toy_params({k: jnp.asarray(v) for k, v in TH0.items()})
-    s = plan_tune_settings({"tune_plan": {"loss": {"tasks": [1.0, 1.0]}, "iterations": 12}})
+    s = plan_tune_settings({"tune_plan": {"loss": {"tasks": [1.0, 1.0], "effort": 0.1},
+                                          "iterations": 12}})
     names = list(s["params"])
     start = to_raw(planner_values(pp), names)
     task = PlanTask(settings=s, problem=SimpleNamespace(params=pp, q_tilde0=np.zeros(4)),
@@ -106,6 +107,6 @@ def test_tune_plan_on_the_case_study_writes_its_outputs(tmp_path):
     val = json.loads((out / "validation.json").read_text())
     assert pj["tuned"] == ["K_o", "k_t", "k_grad", "cost_high", "cost_low", "mu"]
     assert any(s.startswith("controller.params.planner.cost_high=") for s in pj["set"])
-    np.testing.assert_allclose(val["start"]["loss"], 5.1, rtol=1e-4)
+    np.testing.assert_allclose(val["start"]["loss"], 6.0, rtol=1e-4)  # six terms, each 1 at the start
     assert np.isfinite(val["best"]["loss"]) and val["best"]["loss"] <= val["start"]["loss"]
     assert (out / "terms.png").exists() and (out / "loss.png").exists()

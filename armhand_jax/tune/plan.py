@@ -37,7 +37,7 @@ plan of the configured (start) params, so every term is 1 at the start::
         object: 1.0        # mean |e~_o|^2
         tasks: [1.0, 1.0, 1.0]   # per task h, mean |sigma_hd - sigma_h|^2
         constraint: 1.0    # mean C_Sigma
-        effort: 0.1        # mean qdot~_d^T W qdot~_d
+        effort: 1.0        # mean qdot~_d^T W qdot~_d
 
 The tuned values are held as logs (``cost_low`` as the logit of C-underbar / C-bar, so the
 reinsertion threshold stays below the removal one, as (3.16) requires). There is no batch of
@@ -75,7 +75,7 @@ PLAN_TUNE_DEFAULTS: dict = {
     "checkpoint_every": 1,
     "seed": 0,
     "temperature": {"start": 0.3, "end": 0.01, "schedule": "geometric"},
-    "loss": {"object": 1.0, "tasks": [1.0, 1.0, 1.0], "constraint": 1.0, "effort": 0.1},
+    "loss": {"object": 1.0, "tasks": [1.0, 1.0, 1.0], "constraint": 1.0, "effort": 1.0},
 }
 LOSS_KEYS = ("object", "tasks", "constraint", "effort")
 
