@@ -107,6 +107,6 @@ def test_tune_plan_on_the_case_study_writes_its_outputs(tmp_path):
     val = json.loads((out / "validation.json").read_text())
     assert pj["tuned"] == ["K_o", "k_t", "k_grad", "cost_high", "cost_low", "mu"]
     assert any(s.startswith("controller.params.planner.cost_high=") for s in pj["set"])
-    np.testing.assert_allclose(val["start"]["loss"], 6.0, rtol=1e-4)  # six terms, each 1 at the start
+    np.testing.assert_allclose(val["start"]["loss"], 6.0, rtol=1e-4)  # six terms, 1 each
     assert np.isfinite(val["best"]["loss"]) and val["best"]["loss"] <= val["start"]["loss"]
     assert (out / "terms.png").exists() and (out / "loss.png").exists()

@@ -47,7 +47,6 @@ noise of a config cannot change it (they enter when the tuned plan is run in clo
 
 from __future__ import annotations
 
-import copy
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -97,15 +96,10 @@ def _num(path: str, v, positive: bool = True, allow_none: bool = False):
 
 def plan_tune_settings(cfg) -> dict:
     """The ``tune_plan`` section merged over :data:`PLAN_TUNE_DEFAULTS`, checked key by key."""
-    from armhand_jax._util import plain
+    from armhand_jax.tune.task import check_backtrack, section_over_defaults
 
-    raw = cfg.get("tune_plan") if isinstance(cfg, Mapping) else None
-    raw = {} if raw is None else plain(raw)
-    out = copy.deepcopy(PLAN_TUNE_DEFAULTS)
+    raw, out = section_over_defaults(cfg, "tune_plan", PLAN_TUNE_DEFAULTS)
     for k, v in raw.items():
-        if k not in PLAN_TUNE_DEFAULTS:
-            opts = ", ".join(repr(o) for o in closest_first(str(k), PLAN_TUNE_DEFAULTS))
-            raise ConfigError(f"tune_plan.{k}: unknown key; valid keys: {opts}")
         if k == "loss":
             if not isinstance(v, Mapping):
                 raise ConfigError(f"tune_plan.loss: expected a mapping {list(LOSS_KEYS)}, "
@@ -142,12 +136,7 @@ def plan_tune_settings(cfg) -> dict:
         out[k] = _num(f"tune_plan.{k}", out[k])
     for k in ("duration", "plan_dt", "validate_duration"):
         out[k] = _num(f"tune_plan.{k}", out[k], allow_none=True)
-    b = out["backtrack"]
-    if b is not None and (isinstance(b, bool) or not isinstance(b, int | float)
-                          or not 0.0 < b < 1.0):
-        raise ConfigError(f"tune_plan.backtrack: expected a factor in (0, 1) or null, got {b!r}")
-    out["backtrack_tolerance"] = _num("tune_plan.backtrack_tolerance",
-                                      out["backtrack_tolerance"], False)
+    check_backtrack("tune_plan", out)
     return out
 
 

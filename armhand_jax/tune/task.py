@@ -125,15 +125,36 @@ TUNE_DEFAULTS: dict = {
 THEOREM1_DEFAULTS: dict = {"weight": 1.0, "Phi": 0.01, "k_n": 0.0, "delta": 0.05, "rhos": None}
 
 
+def section_over_defaults(cfg, name: str, defaults: Mapping) -> tuple[dict, dict]:
+    """``(raw, merged)``: the config's section ``name`` as plain values and a deep copy of
+    ``defaults`` to merge it into, after refusing any key ``defaults`` lacks (the error names
+    the nearest valid keys first)."""
+    raw = cfg.get(name) if isinstance(cfg, Mapping) else None
+    raw = {} if raw is None else _plain(raw)
+    for k in raw:
+        if k not in defaults:
+            opts = ", ".join(repr(o) for o in closest_first(str(k), defaults))
+            raise ConfigError(f"{name}.{k}: unknown key; valid keys: {opts}")
+    return raw, copy.deepcopy(dict(defaults))
+
+
+def check_backtrack(name: str, out: Mapping) -> None:
+    """``out["backtrack"]`` a factor in (0, 1) or None, ``out["backtrack_tolerance"]`` >= 0
+    (the step-back of :func:`armhand_jax.tune.loop.run`); errors name ``name.<key>``."""
+    b = out["backtrack"]
+    if b is not None and (isinstance(b, bool) or not isinstance(b, int | float)
+                          or not 0.0 < b < 1.0):
+        raise ConfigError(f"{name}.backtrack: expected a factor in (0, 1) or null, got {b!r}")
+    bt = out["backtrack_tolerance"]
+    if isinstance(bt, bool) or not isinstance(bt, int | float) or not bt >= 0.0:
+        raise ConfigError(f"{name}.backtrack_tolerance: expected a non-negative number, "
+                          f"got {bt!r}")
+
+
 def tune_settings(cfg) -> dict:
     """The ``tune`` section merged over :data:`TUNE_DEFAULTS`, checked key by key."""
-    raw = cfg.get("tune") if isinstance(cfg, Mapping) else None
-    raw = {} if raw is None else _plain(raw)
-    out = copy.deepcopy(TUNE_DEFAULTS)
+    raw, out = section_over_defaults(cfg, "tune", TUNE_DEFAULTS)
     for k, v in raw.items():
-        if k not in TUNE_DEFAULTS:
-            opts = ", ".join(repr(o) for o in closest_first(str(k), TUNE_DEFAULTS))
-            raise ConfigError(f"tune.{k}: unknown key; valid keys: {opts}")
         if k == "loss":
             if not isinstance(v, Mapping):
                 raise ConfigError(f"tune.loss: expected a mapping of terms, got {v!r}")
@@ -185,13 +206,7 @@ def tune_settings(cfg) -> dict:
     for k in ("duration", "learning_rate", "clip", "start_scale"):
         if isinstance(out[k], bool) or not isinstance(out[k], int | float) or not out[k] > 0:
             raise ConfigError(f"tune.{k}: expected a positive number, got {out[k]!r}")
-    b = out["backtrack"]
-    if b is not None and (isinstance(b, bool) or not isinstance(b, int | float)
-                          or not 0.0 < b < 1.0):
-        raise ConfigError(f"tune.backtrack: expected a factor in (0, 1) or null, got {b!r}")
-    bt = out["backtrack_tolerance"]
-    if isinstance(bt, bool) or not isinstance(bt, int | float) or not bt >= 0.0:
-        raise ConfigError(f"tune.backtrack_tolerance: expected a non-negative number, got {bt!r}")
+    check_backtrack("tune", out)
     d = out["diverged_loss"]
     if d is not None and (isinstance(d, bool) or not isinstance(d, int | float)
                           or not math.isfinite(d) or d < 0):
