@@ -14,7 +14,9 @@ gains are the evaluated ones with the lowest training loss, ``params_best``). Wr
 * ``report.md`` -- the numbers of both in one table.
 
 The default is sized for a 2-core CPU: 2 worlds, 0.05 s rollouts, 12 iterations at learning
-rate 0.1 (log-gain space; at 0.2 a step took both worlds into divergence); the time goes almost
+rate 0.5 (log-gain space), with the loop's backtracking: the first step takes both worlds into
+divergence, is rejected and retaken at half the length (without backtracking no rate above 0.1
+was stable here, and 0.1 ended at half the start's loss); the time goes almost
 all into compiling the gradient of the closed loop (about 7.5 minutes cold on 2 cores) and the
 controller for MuJoCo. ``--set`` passes config overrides through (``--set tune.worlds=1024`` on
 a GPU).
@@ -32,7 +34,7 @@ import time
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 DEFAULT_CONFIG = os.path.join(ROOT, "configs", "ch4_regrasp.yaml")
 DEFAULT_SETTINGS = {"tune.worlds": 2, "tune.validate_worlds": 2, "tune.duration": 0.05,
-                    "tune.iterations": 12, "tune.start_scale": 0.2, "tune.learning_rate": 0.1}
+                    "tune.iterations": 12, "tune.start_scale": 0.2, "tune.learning_rate": 0.5}
 
 
 def _row(name, res):
@@ -57,7 +59,8 @@ def write_report(out: str, settings: dict, wall_s: float) -> str:
         f" in {len(hist)} iterations; {tj['time_per_iteration_s']:.2f} s per iteration after "
         f"the first ({hist[0]['wall_time_s']:.0f} s, compilation); worlds with a non-finite "
         f"gradient: {int(sum(h.get('nonfinite_grad_worlds', 0) for h in hist))}; diverged: "
-        f"{int(sum(h.get('diverged', 0) for h in hist))}.", "",
+        f"{int(sum(h.get('diverged', 0) for h in hist))}; steps rejected and retaken shorter "
+        f"(tune.backtrack): {int(sum(h.get('rejected', 0) for h in hist))}.", "",
         f"Held-out validation ({vj['worlds']} worlds, seed {vj['seed']}, {vj['duration_s']} s):",
         "",
         "| engine / gains | loss | force term | normal-force error, final (N) | "

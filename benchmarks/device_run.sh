@@ -39,16 +39,17 @@ for s in "${steps[@]}"; do
     tune_ch4|tune_ch4_x5)  # H200: compile ~395 s, then ~1.9 s per iteration (1024 x 0.1 s)
       # the run lives outside $OUT (fresh per call) so that a run cut by its limit resumes from
       # its checkpoint in the next call on the same machine; its files are copied to $OUT.
-      # Learning rate 0.1: the config's 0.05 left the loss flat over the first five steps of
-      # the 2026-12-17 H200 run; 0.2 works in the quick start but diverged at its fourth step
-      # in the 2026-12-20 CPU comparison of benchmarks/tuning.py (RESULTS.md)
+      # Learning rate 0.5 with the loop's backtracking (tune.backtrack, on by default): the
+      # config's 0.05 left the loss flat over the first five steps of the 2026-12-17 H200 run;
+      # without backtracking 0.2 diverged at its fourth step in the 2026-12-20 CPU comparison;
+      # with it, 0.5 reached 42.8 from 4718 in 12 steps on the CPU (2026-12-21, RESULTS.md)
       scale=0.2; [ "$s" = tune_ch4_x5 ] && scale=5.0
       dir="${TUNE_ROOT:-runs/device}/$s"
       JAX_DEFAULT_MATMUL_PRECISION=${TUNE_PRECISION:-highest} \
       timeout "${T_TUNE:-540}" python3 -m armhand_jax.cli tune configs/ch4_regrasp.yaml \
         --worlds "${TUNE_WORLDS:-1024}" --iterations "${TUNE_ITERS:-50}" \
         --duration "${TUNE_DURATION:-0.1}" --start-scale $scale --no-progress --resume \
-        --set tune.checkpoint_every=${TUNE_CKPT:-1} --set tune.learning_rate=${TUNE_LR:-0.1} \
+        --set tune.checkpoint_every=${TUNE_CKPT:-1} --set tune.learning_rate=${TUNE_LR:-0.5} \
         --out "$dir" 2>&1 | quiet | tail -8
       if [ "${VALIDATE:-1}" = 1 ] && [ -f "$dir/params.json" ]; then
         JAX_DEFAULT_MATMUL_PRECISION=${TUNE_PRECISION:-highest} \
@@ -61,7 +62,7 @@ for s in "${steps[@]}"; do
     compare_ch4)
       timeout "${T_CMP:-200}" python3 benchmarks/tuning.py configs/ch4_regrasp.yaml \
         --set tune.worlds=256 --set tune.duration=0.1 --set tune.start_scale=0.2 \
-        --iterations 30 --population 16 --no-progress --json "$OUT/tuning_ch4.json" 2>&1 \
+        --set tune.learning_rate=${TUNE_LR:-0.5} --iterations 30 --population 16 --no-progress --json "$OUT/tuning_ch4.json" 2>&1 \
         | quiet | tail -15 ;;
   esac
 done

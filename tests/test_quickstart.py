@@ -18,7 +18,10 @@ def test_report_states_the_loss_history_and_whether_the_tuned_gains_beat_the_sta
     (tmp_path / "tune").mkdir()
     (tmp_path / "validate").mkdir()
     hist = [{"loss": 4718.0, "wall_time_s": 540.0, "nonfinite_grad_worlds": 1.0, "diverged": 0},
-            {"loss": 56.5, "wall_time_s": 0.7, "nonfinite_grad_worlds": 0.0, "diverged": 0}]
+            {"loss": 1e6, "wall_time_s": 0.7, "nonfinite_grad_worlds": 0.0, "diverged": 2,
+             "rejected": 1},
+            {"loss": 56.5, "wall_time_s": 0.7, "nonfinite_grad_worlds": 0.0, "diverged": 0,
+             "rejected": 0}]
     json.dump({"history": hist, "n_worlds": 2, "duration_s": 0.05, "device": "cpu",
                "time_per_iteration_s": 0.7}, open(tmp_path / "tune" / "tune.json", "w"))
     json.dump({"worlds": 2, "seed": 1000, "duration_s": 0.05,
@@ -29,6 +32,7 @@ def test_report_states_the_loss_history_and_whether_the_tuned_gains_beat_the_sta
     text = write_report(str(tmp_path), {"tune.worlds": 2}, 700.0)
     assert (tmp_path / "report.md").read_text() == text
     assert "loss 4718 -> 56.5" in text and "non-finite gradient: 1" in text
+    assert "diverged: 2; steps rejected and retaken shorter (tune.backtrack): 1." in text
     assert "| mujoco / initial | 4980 |" in text and "| mujoco / tuned | 532.3 |" in text
     assert "mujoco: the tuned gains beat the start." in text
 
