@@ -14,8 +14,8 @@ A plan is good when (3.2) it keeps the object where the main task wants it (the 
 pose errors e~_o of (3.4)), drives the secondary tasks to their goals (moment residual (3.35),
 symmetric grasp (3.38), manipulability (3.42)), keeps away from the joint limits and finger
 collisions (C_Sigma of (3.9)) and does so without needless motion (qdot~_d^T W qdot~_d). The
-per-plan loss is the weighted sum of these five terms, each divided by its value on the hard
-plan of the configured (start) params, so every term is 1 at the start::
+per-plan loss is the weighted sum of these terms (one per task), each divided by its value on
+the hard plan of the configured (start) params, so every term is 1 at the start::
 
     tune_plan:
       params: [K_o, k_t, k_grad, cost_high, cost_low, mu]   # any subset
