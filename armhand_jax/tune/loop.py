@@ -19,7 +19,8 @@ optimises the unconstrained leaves of :mod:`armhand_jax.tune.transforms`:
   state they had, scales the step by ``backtrack`` (cumulatively; accepted steps keep the scale),
   and takes the step from there again with the gradient evaluated there. The rejected
   evaluation stays in the history (``rejected``: 1, with the ``step_scale`` in force), so the
-  count of rollouts is honest. Without it (the default) every step is taken;
+  count of rollouts is honest. Without it (this function's default; a config's ``tune.backtrack``
+  defaults to 0.5) every step is taken;
 - every ``checkpoint_every`` iterations the whole state (iteration, params, optimizer state,
   history, best params with their optimizer state and gradient, step scale) is written
   atomically to ``out_dir/checkpoint.pkl``; ``resume=True`` continues from it
