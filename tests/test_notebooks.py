@@ -10,8 +10,8 @@ NOTEBOOKS = sorted(f for f in os.listdir(os.path.join(ROOT, "notebooks")) if f.e
 
 
 @pytest.mark.slow  # 2 cores, cold: ch3 about 17 min (with tune-plan), ch4 8.6 min (three
-# compilations of its controller), ch5 about 25 min (the gradient of the WAM's closed loop compiles in one cell;
-# 3 min warm)
+# compilations of its controller), ch5 about 25 min (the gradient of the WAM's closed loop
+# compiles in one cell; 3 min warm)
 @pytest.mark.parametrize("name", NOTEBOOKS)
 def test_notebook_executes(name, tmp_path):
     nbformat = pytest.importorskip("nbformat")
