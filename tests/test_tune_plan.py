@@ -76,8 +76,7 @@ def test_tuning_the_toy_planner_lowers_its_hard_plan_loss():
     names = list(s["params"])
     start = to_raw(planner_values(pp), names)
     task = PlanTask(settings=s, problem=SimpleNamespace(params=pp, q_tilde0=np.zeros(4)),
-                    relaxed=soft, names=names, start=start, start_values=planner_values(pp),
-                    dt=0.004, steps=1000, rho0=None)
+                    relaxed=soft, names=names, start=start, dt=0.004, steps=1000, rho0=None)
     f = task.loss_fn()
     (l0, aux), g = jax.jit(jax.value_and_grad(f, has_aux=True))(start, None, 0.3)
     for k, v in g.items():

@@ -223,15 +223,24 @@ class PlanTask:
     relaxed: Any           # the relaxed PlannerModel (armhand_jax.planner.relax)
     names: list
     start: dict            # tuned leaves at the (detuned) start
-    start_values: dict     # planner values at the start (config units)
     dt: float
     steps: int
     rho0: Any
     validate_steps: int | None = None  # the validation's hard-plan length (None: steps)
-    norms: dict | None = None   # the start's hard-plan terms (set by calibrate)
 
     def __post_init__(self):
+        # per plan length: the jitted hard plan, and the start's hard-plan terms (normalisers)
         self._hard, self._norms = {}, {}
+
+    @property
+    def start_values(self) -> dict:
+        """Planner values at the start (config units)."""
+        return planner_values(self.problem.params)
+
+    @property
+    def norms(self) -> dict | None:
+        """The start's hard-plan terms over the tuning horizon (None until :meth:`calibrate`)."""
+        return self._norms.get(self.steps)
 
     def _plan(self, raw, T, steps=None):
         from armhand_jax.planner import plan, planner_init
@@ -266,9 +275,11 @@ class PlanTask:
         return {"object": w["object"], **{f"task_{i + 1}": w["tasks"][i] for i in range(n)},
                 "constraint": w["constraint"], "effort": w["effort"]}
 
-    def loss(self, terms: Mapping) -> Any:
-        wt = self.weights()
-        return sum(wt[k] * terms[k] / self.norms[k] for k in self.terms_names if wt[k] > 0)
+    def loss(self, terms: Mapping, norms: Mapping | None = None) -> Any:
+        """The weighted sum of ``terms``, each divided by its normaliser (default: the tuning
+        horizon's, :attr:`norms`)."""
+        wt, norms = self.weights(), self.norms if norms is None else norms
+        return sum(wt[k] * terms[k] / norms[k] for k in self.terms_names if wt[k] > 0)
 
     def loss_fn(self):
         """``(raw, key, T) -> (loss, aux)`` for :func:`armhand_jax.tune.run` (the key is unused:
@@ -294,14 +305,10 @@ class PlanTask:
         if steps not in self._norms:
             t0 = plan_terms(fn(self.start), self.relaxed.weights, self.problem.params.task_desired)
             self._norms[steps] = {k: max(float(v), 1e-12) for k, v in t0.items()}
-        if steps == self.steps and self.norms is None:
-            self.norms = self._norms[steps]
         norms = self._norms[steps]
         out = fn(raw)
         t = plan_terms(out, self.relaxed.weights, self.problem.params.task_desired)
-        wt = self.weights()
-        return {"loss": float(sum(wt[k] * t[k] / norms[k] for k in self.terms_names
-                                  if wt[k] > 0)),
+        return {"loss": float(self.loss(t, norms)),
                 "terms": {k: float(t[k] / norms[k]) for k in self.terms_names},
                 "plan_steps": steps, "plan_s": (steps - 1) * self.dt,
                 "stack_switches": _switches(out.active),
@@ -346,11 +353,10 @@ def build_plan_task(cfg) -> PlanTask:
     names = list(s["params"])
     start_vals = planner_values(prob.params)
     start = to_raw(start_vals, names, s["start_scale"])
-    start_values = planner_values(from_raw(start, prob.params))
     # the start's problem is the detuned one: its hard plan is the normaliser
     prob = prob._replace(params=from_raw(start, prob.params))
     return PlanTask(settings=s, problem=prob, relaxed=relaxed_ch3_model(prob, world.system),
-                    names=names, start=start, start_values=start_values, dt=float(dt),
+                    names=names, start=start, dt=float(dt),
                     steps=steps, rho0=cp.get("rho0", 0.0), validate_steps=vsteps)
 
 
@@ -435,10 +441,9 @@ def main(argv=None) -> int:
               "tuned": task.names, "start": task.start_values,
               "last": planner_values(from_raw(res.params, task.problem.params)),
               "best": best_vals, "best_iteration": res.best_iteration,
-              "set": planner_overrides({k: best_vals[k] for k in
-                                        (task.names + (["cost_low"] if "cost_high" in task.names
-                                                       else []))
-                                        if k in best_vals}),
+              # cost_low follows a tuned cost_high (their ratio is kept when it is not tuned)
+              "set": planner_overrides({k: v for k, v in best_vals.items() if k in task.names
+                                        or (k == "cost_low" and "cost_high" in task.names)}),
               "settings": s, "plan_steps": task.steps, "plan_dt": task.dt}
         with open(os.path.join(out, "params.json"), "w") as f:
             json.dump(pj, f, indent=2)
