@@ -2,7 +2,8 @@
 # The figures of benchmarks/RESULTS.md that need a GPU, in one device session (each step under
 # its own time limit, so a slow one leaves the others their share; every script writes its JSON
 # as it goes). Usage: OUT=dir bash benchmarks/device_run.sh [steps...]
-# steps: planar sweep grad_diag ch5 tune_ch4 tune_ch4_x5 compare_ch4 (default: planar tune_ch4
+# steps: planar sweep grad_diag ch5 tune_ch4 tune_ch4_x5 compare_ch4 compare_tuned h100
+# grad_check (default: planar tune_ch4
 # ch5 tune_ch4_x5 compare_ch4, in that order)
 set -u
 OUT=${OUT:-runs/device}
@@ -64,6 +65,22 @@ for s in "${steps[@]}"; do
         --set tune.worlds=256 --set tune.duration=0.1 --set tune.start_scale=0.2 \
         --set tune.learning_rate=${TUNE_LR:-0.5} --iterations 30 --population 16 --no-progress --json "$OUT/tuning_ch4.json" 2>&1 \
         | quiet | tail -15 ;;
+    compare_tuned)  # CMA-ES and random search on the problem of tune_ch4 (run before, same
+      # machine), its run taken as the gradient method: no second ~400 s gradient compilation
+      timeout "${T_CMP:-400}" python3 benchmarks/tuning.py configs/ch4_regrasp.yaml \
+        --set tune.worlds=${TUNE_WORLDS:-1024} --set tune.duration=${TUNE_DURATION:-0.1} \
+        --set tune.start_scale=0.2 --set tune.learning_rate=${TUNE_LR:-0.5} \
+        --gradient-from "${TUNE_ROOT:-runs/device}/tune_ch4" --generations ${CMP_GENS:-20} \
+        --population 16 --no-progress --json "$OUT/tuning_ch4.json" 2>&1 | quiet | tail -15 ;;
+    h100)  # the planar closed loop at the largest batch, the CPU pool and the iterations sweep
+      timeout "${T_H100:-300}" python3 benchmarks/throughput.py --config configs/ch4_regrasp.yaml \
+        --batch ${H100_BATCH:-65536} --periods 100 --repeats 2 --iterations 1 2 4 8 --skip grad \
+        --json "$OUT/throughput_planar.json" 2>&1 | quiet | tail -30 ;;
+    grad_check)  # the tuning gradient against central differences, float64, short horizon
+      XLA_FLAGS="${GC_XLA_FLAGS:---xla_gpu_autotune_level=0}" \
+      timeout "${T_GC:-420}" python3 benchmarks/grad_check.py configs/ch4_regrasp.yaml \
+        --set tune.worlds=${GC_WORLDS:-16} --set tune.duration=${GC_DURATION:-0.05} \
+        --json "$OUT/grad_check_ch4.json" 2>&1 | quiet | tail -20 ;;
   esac
 done
 echo "=== done $(date -u +%FT%TZ)"

@@ -40,6 +40,46 @@ def _first_reaching(evals, losses, target):
     return (None, None) if hit.size == 0 else (int(evals[hit[0]]), int(hit[0]))
 
 
+def _gradient_from_run(run_dir, task, s, W, held) -> dict:
+    """The gradient method's record from an ``armhand tune`` run (``--gradient-from``).
+
+    Refuses a run whose settings differ from this task's where they change the loss or the
+    start (worlds, duration, start scale, seed, loss weights, tuned params, learning rate)."""
+    from armhand_jax.errors import ConfigError
+    from armhand_jax.tune.task import params_from_json, params_to_json
+
+    with open(os.path.join(run_dir, "tune.json")) as f:
+        tj = json.load(f)
+    with open(os.path.join(run_dir, "params.json")) as f:
+        pj = json.load(f)
+    rs = pj.get("settings", {})
+    for k in ("worlds", "duration", "start_scale", "seed", "loss", "params", "learning_rate",
+              "clip", "backtrack", "backtrack_tolerance", "diverged_loss"):
+        if k in s and json.dumps(rs.get(k), sort_keys=True, default=str) != json.dumps(
+                s[k], sort_keys=True, default=str):
+            raise ConfigError(f"--gradient-from {run_dir}: tune.{k} is {rs.get(k)!r} there and "
+                              f"{s[k]!r} here")
+    start = params_to_json(task.start)
+    if any(not np.allclose(start[k], pj["params_initial"][k]) for k in start):
+        raise ConfigError(f"--gradient-from {run_dir}: its start is not this task's start")
+    h = tj["history"]
+    steps = [x["wall_time_s"] for x in h]
+    best = pj.get("params_best") or pj["params"]
+    return {
+        "source": os.path.abspath(run_dir), "device": tj.get("device"),
+        "losses": [x["loss"] for x in h],
+        "evaluations": [W * (i + 1) for i in range(len(h))],
+        "wall_s": list(np.cumsum(steps)), "total_wall_s": float(np.sum(steps)),
+        "first_step_s (compile)": steps[0] if steps else None,
+        "step_s_median": float(np.median(steps[1:])) if len(steps) > 1 else None,
+        "nonfinite_grad_iterations": int(sum(x["nonfinite_grad_entries"] > 0 for x in h)),
+        "learning_rate": float(s["learning_rate"]), "backtrack": s["backtrack"],
+        "rejected_steps": int(sum(x.get("rejected", 0) for x in h)),
+        "step_scales": [x.get("step_scale", 1.0) for x in h],
+        "best_iteration": pj.get("best_iteration"),
+        "heldout_loss": float(held(params_from_json(best))), "params": best}
+
+
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("config")
@@ -52,6 +92,10 @@ def main(argv=None) -> dict:
     ap.add_argument("--sigma0", type=float, default=0.3)
     ap.add_argument("--methods", nargs="+", default=["gradient", "cma_es", "random_search"],
                     choices=["gradient", "cma_es", "random_search"])
+    ap.add_argument("--gradient-from", default=None, metavar="DIR",
+                    help="take the gradient method from an `armhand tune` run in DIR (its "
+                         "tune.json history and params.json) instead of running it here; the "
+                         "run must be of the same config, worlds, duration, start and seed")
     ap.add_argument("--x64", action="store_true")
     ap.add_argument("--json", default=None)
     ap.add_argument("--no-progress", action="store_true")
@@ -96,7 +140,10 @@ def main(argv=None) -> dict:
     res["start_heldout_loss"] = l_start
     res["heldout_compile_and_eval_s"] = time.perf_counter() - t0
 
-    if "gradient" in a.methods:
+    if "gradient" in a.methods and a.gradient_from:
+        res["methods"]["gradient"] = _gradient_from_run(a.gradient_from, task, s, W, held)
+        save()
+    elif "gradient" in a.methods:
         t0 = time.perf_counter()
         r = run(loss_fn, task.start, spec, iterations=iters, seed=seed,
                 optimizer=default_optimizer(float(s["learning_rate"]), float(s["clip"])),
