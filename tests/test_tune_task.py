@@ -287,3 +287,41 @@ def test_ch3_config_tunes_the_parallel_law_gains_with_a_theorem1_term():
     check_plan_playback(cfg, s)  # the configured params are all the law's gains
     assert all(p.startswith("gains.") for p in s["params"]) and s["temperature"] is None
     assert s["theorem1"]["weight"] > 0 and s["loss"]["force"]["weight"] > 0
+
+
+def test_start_from_json_reads_an_earlier_runs_best_params_and_names_what_differs(tmp_path):
+    """`armhand tune --start`: the best params of an earlier run's params.json become the start
+    (the last params where the run kept no best); other names or shapes are refused."""
+    import json
+
+    from armhand_jax.tune.task import TuneTask, params_to_json, start_from_json
+
+    start = {"K_d": jnp.log(jnp.full(4, 900.0)), "f_o": jnp.log(jnp.asarray(10.0))}
+    task = TuneTask(setup=None, settings={}, names=("K_d", "f_o"), params_full=None,
+                    start=start)
+    best = {k: v - 1.0 for k, v in start.items()}
+    last = {k: v + 1.0 for k, v in start.items()}
+    f = tmp_path / "params.json"
+    f.write_text(json.dumps({"params": params_to_json(last), "params_best": params_to_json(best),
+                             "params_initial": params_to_json(start)}))
+    got = start_from_json(task, str(f))
+    for k in start:
+        np.testing.assert_allclose(got[k], best[k], rtol=1e-6)
+        assert got[k].shape == start[k].shape
+    np.testing.assert_allclose(start_from_json(task, str(f), "params")["f_o"], last["f_o"],
+                               rtol=1e-6)
+    f.write_text(json.dumps({"params": params_to_json(last), "params_best": None}))
+    np.testing.assert_allclose(start_from_json(task, str(f))["K_d"], last["K_d"], rtol=1e-6)
+
+    f.write_text(json.dumps({"params": {"K_d": [1.0] * 4, "K_p": 1.0}}))
+    with pytest.raises(ConfigError, match=r"missing: f_o; not tuned here: K_p; tuned here: "
+                                          r"K_d, f_o"):
+        start_from_json(task, str(f))
+    f.write_text(json.dumps({"params": {"K_d": [1.0] * 3, "f_o": 1.0}}))
+    with pytest.raises(ConfigError, match=r"K_d has shape \(3,\) there and \(4,\) here"):
+        start_from_json(task, str(f))
+    f.write_text(json.dumps({"settings": {}}))
+    with pytest.raises(ConfigError, match="no 'params' in the file.*its keys: settings"):
+        start_from_json(task, str(f))
+    with pytest.raises(ConfigError, match="cannot read a params.json"):
+        start_from_json(task, str(tmp_path / "absent.json"))

@@ -1,15 +1,17 @@
 """``armhand tune`` and ``armhand validate``.
 
     armhand tune CONFIG [--worlds N] [--iterations K] [--duration S] [--start-scale F]
-                        [--devices N|all] [--out DIR] [--resume] [--set key=value ...] [--x64]
-                        [--no-progress]
+                        [--start PARAMS_JSON] [--devices N|all] [--out DIR] [--resume]
+                        [--set key=value ...] [--x64] [--no-progress]
     armhand validate CONFIG --params FILE [--worlds N] [--duration S] [--engine both|mjx|mujoco]
                         [--devices N|all] [--out DIR] [--set key=value ...] [--x64]
 
 ``tune`` optimises the controller gains named by the config's ``tune`` section (see
 :mod:`armhand_jax.tune.task`) by gradient through batched MJX rollouts (adam, clipping,
 diverged worlds masked), checkpointing every ``tune.checkpoint_every`` iterations; ``--resume``
-continues an interrupted run to the same result. It writes ``params.json`` (initial and tuned
+continues an interrupted run to the same result; ``--start`` starts from the best params of an
+earlier run's ``params.json`` (a horizon curriculum: a start that diverges on the full horizon
+is first tuned on a short one). It writes ``params.json`` (initial and tuned
 controller params), ``tune.json`` (loss history, gradient norms, diverged counts, wall time)
 and ``loss.png``.
 
@@ -21,6 +23,7 @@ writes ``validate.json`` with the two side by side and ``validate.png``.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import sys
@@ -67,6 +70,10 @@ def tune_main(argv=None) -> int:
     p.add_argument("--iterations", type=int, default=None)
     p.add_argument("--start-scale", type=float, default=None,
                    help="detuned start: every tuned gain times this factor")
+    p.add_argument("--start", default=None, metavar="PARAMS_JSON",
+                   help="start from the params_best of an earlier run's params.json (same "
+                        "controller and tune.params) instead of the configured gains times "
+                        "--start-scale")
     p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pkl")
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
@@ -95,6 +102,10 @@ def _tune(args) -> int:
     t0 = time.perf_counter()
     task = build(cfg)
     s = task.settings
+    if args.start is not None:
+        from armhand_jax.tune.task import start_from_json
+
+        task = dataclasses.replace(task, start=start_from_json(task, args.start))
     spec = {k: "identity" for k in task.start}
     res = run(task.loss_fn(mesh=mesh), task.start, spec, iterations=int(s["iterations"]),
               seed=int(s["seed"]),
@@ -107,6 +118,7 @@ def _tune(args) -> int:
     with open(os.path.join(out, "params.json")) as f:
         pj = json.load(f)
     pj.update({"config": os.path.abspath(args.config), "overrides": list(args.overrides),
+               "start_from": None if args.start is None else os.path.abspath(args.start),
                "controller": task.setup.controller.name, "tuned": list(task.names),
                "representation": "log gains" + (
                    " (the controller's params are softplus^-1(exp(value)))"

@@ -627,6 +627,44 @@ def build(cfg) -> TuneTask:
                     start=start, penalty=penalty, representation=rep)
 
 
+def start_from_json(task: TuneTask, path: str, which: str = "params_best") -> dict:
+    """A start for ``task`` from a ``params.json`` of an earlier ``armhand tune`` run.
+
+    ``which`` picks ``params_best`` (the lowest training loss; falls back to ``params`` where a
+    run has none) or ``params``. The file's tuned names and leaf shapes must be the task's (same
+    controller and ``tune.params``); values are in the tuning representation (log gains), as
+    written. Used to continue a run on another horizon or batch (a horizon curriculum: a start
+    that diverges on the long horizon is first tuned on a short one)."""
+    import json
+
+    if which not in ("params_best", "params"):
+        raise ConfigError(f"start_from_json: which must be 'params_best' or 'params', "
+                          f"got {which!r}")
+    try:
+        with open(path) as f:
+            pj = json.load(f)
+    except (OSError, json.JSONDecodeError) as e:
+        raise ConfigError(f"--start {path}: cannot read a params.json ({e})") from None
+    d = pj.get(which) or pj.get("params")
+    if not isinstance(d, Mapping):
+        raise ConfigError(f"--start {path}: no 'params' in the file (not written by armhand "
+                          f"tune?); its keys: {', '.join(sorted(pj)) or 'none'}")
+    missing = [n for n in task.names if n not in d]
+    extra = [n for n in d if n not in task.names]
+    if missing or extra:
+        raise ConfigError(f"--start {path}: its tuned params differ from tune.params; missing: "
+                          f"{', '.join(missing) or 'none'}; not tuned here: "
+                          f"{', '.join(extra) or 'none'}; tuned here: {', '.join(task.names)}")
+    out = {}
+    for n in task.names:
+        v = jnp.asarray(np.asarray(d[n], dtype=float), jnp.result_type(float))
+        want = np.shape(task.start[n])
+        if v.shape != want:
+            raise ConfigError(f"--start {path}: {n} has shape {v.shape} there and {want} here")
+        out[n] = v
+    return out
+
+
 def params_to_json(sub: Mapping) -> dict:
     return {k: np.asarray(v).tolist() for k, v in sub.items()}
 
