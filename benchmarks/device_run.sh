@@ -46,10 +46,24 @@ for s in "${steps[@]}"; do
       # with it, 0.5 reached 42.8 from 4718 in 12 steps on the CPU (2026-12-21, RESULTS.md)
       scale=0.2; [ "$s" = tune_ch4_x5 ] && scale=5.0
       dir="${TUNE_ROOT:-runs/device}/$s"
+      from=(--start-scale $scale)
+      if [ "$s" = tune_ch4_x5 ]; then
+        # the 5x start diverges in every world within 20 ms (CPU, 2026-12-21), where a
+        # diverged world counts at a constant with no gradient: first tuned on 10 ms, logged
+        # every period (its own ~400 s compilation), then the full horizon from its best
+        JAX_DEFAULT_MATMUL_PRECISION=${TUNE_PRECISION:-highest} \
+        timeout "${T_TUNE:-540}" python3 -m armhand_jax.cli tune configs/ch4_regrasp.yaml \
+          --worlds "${TUNE_WORLDS:-1024}" --iterations "${X5_SHORT_ITERS:-10}" --duration 0.01 \
+          --set output.log_every=1 --start-scale 5.0 --no-progress --resume \
+          --set tune.checkpoint_every=${TUNE_CKPT:-1} --set tune.learning_rate=${TUNE_LR:-0.5} \
+          --out "$dir/short" 2>&1 | quiet | tail -4
+        [ -f "$dir/short/params.json" ] || { mkdir -p "$OUT/$s" && cp -r "$dir"/. "$OUT/$s"/; continue; }
+        from=(--start "$dir/short/params.json")
+      fi
       JAX_DEFAULT_MATMUL_PRECISION=${TUNE_PRECISION:-highest} \
       timeout "${T_TUNE:-540}" python3 -m armhand_jax.cli tune configs/ch4_regrasp.yaml \
         --worlds "${TUNE_WORLDS:-1024}" --iterations "${TUNE_ITERS:-50}" \
-        --duration "${TUNE_DURATION:-0.1}" --start-scale $scale --no-progress --resume \
+        --duration "${TUNE_DURATION:-0.1}" "${from[@]}" --no-progress --resume \
         --set tune.checkpoint_every=${TUNE_CKPT:-1} --set tune.learning_rate=${TUNE_LR:-0.5} \
         --out "$dir" 2>&1 | quiet | tail -8
       if [ "${VALIDATE:-1}" = 1 ] && [ -f "$dir/params.json" ]; then
