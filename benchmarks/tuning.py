@@ -63,21 +63,29 @@ def _gradient_from_run(run_dir, task, s, W, held) -> dict:
     if any(not np.allclose(start[k], pj["params_initial"][k]) for k in start):
         raise ConfigError(f"--gradient-from {run_dir}: its start is not this task's start")
     h = tj["history"]
-    steps = [x["wall_time_s"] for x in h]
     best = pj.get("params_best") or pj["params"]
+    return {"source": os.path.abspath(run_dir), "device": tj.get("device"),
+            **_gradient_record(h, W, s, float(np.sum([x["wall_time_s"] for x in h])),
+                               pj.get("best_iteration"), float(held(params_from_json(best))),
+                               best)}
+
+
+def _gradient_record(h, W, s, wall, best_iteration, heldout, params) -> dict:
+    """The gradient method's entry of the results from its loop history ``h``; ``params``
+    and ``heldout`` are of the best evaluated params, as the baselines report theirs (the last
+    update is never evaluated and may have stepped into divergence)."""
+    steps = [x["wall_time_s"] for x in h]
     return {
-        "source": os.path.abspath(run_dir), "device": tj.get("device"),
         "losses": [x["loss"] for x in h],
         "evaluations": [W * (i + 1) for i in range(len(h))],
-        "wall_s": list(np.cumsum(steps)), "total_wall_s": float(np.sum(steps)),
+        "wall_s": list(np.cumsum(steps)), "total_wall_s": wall,
         "first_step_s (compile)": steps[0] if steps else None,
         "step_s_median": float(np.median(steps[1:])) if len(steps) > 1 else None,
         "nonfinite_grad_iterations": int(sum(x["nonfinite_grad_entries"] > 0 for x in h)),
         "learning_rate": float(s["learning_rate"]), "backtrack": s["backtrack"],
         "rejected_steps": int(sum(x.get("rejected", 0) for x in h)),
         "step_scales": [x.get("step_scale", 1.0) for x in h],
-        "best_iteration": pj.get("best_iteration"),
-        "heldout_loss": float(held(params_from_json(best))), "params": best}
+        "best_iteration": best_iteration, "heldout_loss": heldout, "params": params}
 
 
 def main(argv=None) -> dict:
@@ -151,25 +159,9 @@ def main(argv=None) -> dict:
                 backtrack=None if s["backtrack"] is None else float(s["backtrack"]),
                 backtrack_tolerance=float(s["backtrack_tolerance"]))
         wall = time.perf_counter() - t0
-        h = r.history
-        steps = [x["wall_time_s"] for x in h]
-        res["methods"]["gradient"] = {
-            "losses": [x["loss"] for x in h],
-            "evaluations": [W * (i + 1) for i in range(len(h))],
-            "wall_s": list(np.cumsum(steps)), "total_wall_s": wall,
-            "first_step_s (compile)": steps[0] if steps else None,
-            "step_s_median": float(np.median(steps[1:])) if len(steps) > 1 else None,
-            "nonfinite_grad_iterations": int(sum(x["nonfinite_grad_entries"] > 0 for x in h)),
-            "learning_rate": float(s["learning_rate"]), "backtrack": s["backtrack"],
-            "rejected_steps": int(sum(x.get("rejected", 0) for x in h)),
-            "step_scales": [x.get("step_scale", 1.0) for x in h],
-            # the best evaluated params, as the baselines report theirs (the last update is
-            # never evaluated and may have stepped into divergence)
-            "best_iteration": r.best_iteration,
-            "heldout_loss": float(held(r.params_best if r.params_best is not None
-                                       else r.params)),
-            "params": params_to_json(r.params_best if r.params_best is not None
-                                     else r.params)}
+        best = r.params_best if r.params_best is not None else r.params
+        res["methods"]["gradient"] = _gradient_record(
+            r.history, W, s, wall, r.best_iteration, float(held(best)), params_to_json(best))
         save()
     for m in ("cma_es", "random_search"):
         if m not in a.methods:
