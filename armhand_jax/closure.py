@@ -189,8 +189,15 @@ def _hull_value(W: Array, iters: int) -> Array:
     lam = z / jnp.where(zsum > 0, zsum, 1.0)
     u, lam = jax.lax.stop_gradient(u), jax.lax.stop_gradient(lam)
     # Envelope theorem: at the optimum, t* = u*^T W lambda* (complementary slackness), and
-    # this expression has the gradient d t* / d W = u* lambda*^T.
-    vals = jnp.einsum("fd,dm,fm->f", u, W, lam)
+    # this expression has the gradient d t* / d W = u* lambda*^T. The value is the primal
+    # objective max_j u . w_j of the kept iterate (feasible, so never below the face's
+    # optimum): where the iterations never leave a start that is already primal-optimal (a
+    # face whose Newton steps are not finite keeps its start), the start duals make
+    # u^T W lambda meaningless (-0.0625 against the optimum 1.0 on a three-contact soft-finger
+    # grasp at the poles and the equator), while the primal value is still exact.
+    env = jnp.einsum("fd,dm,fm->f", u, W, lam)
+    primal = jnp.max(jnp.einsum("fd,dm->fm", u, jax.lax.stop_gradient(W)), axis=1)
+    vals = jax.lax.stop_gradient(primal) + env - jax.lax.stop_gradient(env)
     return jnp.min(vals)
 
 

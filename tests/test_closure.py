@@ -6,7 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 from scipy.optimize import linprog
@@ -278,6 +278,8 @@ def test_form_closure_margin_agrees_in_sign_with_the_verdict(theta, phi):
 
 @PROPS
 @given(angles, phases, st.floats(0, 1.2), st.sampled_from(["hard_finger", "soft_finger"]))
+@example(theta=np.arccos(1 - 2 * np.array([0.0, 0.5, 1.0] + [1.0] * 7)), phi=np.zeros(10),
+         mu=1.0, contact="soft_finger")  # two faces whose interior-point steps never move
 def test_frictional_margin_agrees_in_sign_with_the_verdict(theta, phi, mu, contact):
     r, n = on_ellipsoid(theta[:3], phi[:3])
     res = c.frictional_form_closure(r, n, mu, contact, nu=0.2)
