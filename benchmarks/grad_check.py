@@ -22,14 +22,11 @@ Printed per scalar: autodiff, central difference at each step ``h``, and the rel
 from __future__ import annotations
 
 import argparse
-import datetime
 import json
-import os
-import platform
-import sys
 import time
 
 import numpy as np
+from _meta import run_metadata
 
 
 def main(argv=None) -> dict:
@@ -67,13 +64,10 @@ def main(argv=None) -> dict:
         size = int(np.size(p0[n]))
         names += [n] if size == 1 else [f"{n}[{j}]" for j in range(size)]
 
-    res = {"date": datetime.datetime.now().isoformat(timespec="seconds"),
-           "command": " ".join([os.path.basename(sys.executable), *sys.argv]),
-           "device": str(jax.devices()[0]), "device_kind": jax.devices()[0].device_kind,
-           "jax": jax.__version__, "host": platform.node(), "config": a.config,
-           "overrides": a.overrides, "x64": bool(a.x64), "controller": task.setup.controller.name,
-           "worlds": int(s["worlds"]), "duration_s": float(s["duration"]),
-           "start_scale": float(s["start_scale"]), "params": names, "steps": a.steps}
+    res = run_metadata(config=a.config, overrides=a.overrides, x64=bool(a.x64),
+                       controller=task.setup.controller.name, worlds=int(s["worlds"]),
+                       duration_s=float(s["duration"]), start_scale=float(s["start_scale"]),
+                       params=names, steps=a.steps)
 
     def flat_loss(x):
         return loss_fn(unravel(x), key)

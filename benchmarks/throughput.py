@@ -34,14 +34,13 @@ Prints a table and writes every number with device, date and command to ``--json
 from __future__ import annotations
 
 import argparse
-import datetime
 import functools
 import json
 import os
-import platform
 import statistics
-import sys
 import time
+
+from _meta import run_metadata
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 DEFAULT_CONFIGS = [os.path.join(ROOT, "configs", "ch4_regrasp.yaml"),
@@ -391,13 +390,10 @@ def main(argv=None) -> dict:
     agree = 0.1 if q else a.agree_seconds
     workers = min(a.workers, 2) if q else a.workers
 
-    res = {"date": datetime.datetime.now().isoformat(timespec="seconds"),
-           "command": " ".join([os.path.basename(sys.executable), *sys.argv]),
-           "device": str(jax.devices()[0]), "device_kind": jax.devices()[0].device_kind,
-           "n_devices": len(jax.devices()), "devices_swept": devs,
-           "jax": jax.__version__, "host": platform.node(), "cpu_count": os.cpu_count(),
-           "x64": bool(jax.config.jax_enable_x64),
-           "matmul_precision": str(jax.config.jax_default_matmul_precision), "worlds": {}}
+    res = run_metadata(n_devices=len(jax.devices()), devices_swept=devs,
+                       cpu_count=os.cpu_count(), x64=bool(jax.config.jax_enable_x64),
+                       matmul_precision=str(jax.config.jax_default_matmul_precision),
+                       worlds={})
     import mujoco
 
     res["mujoco"] = mujoco.__version__

@@ -23,14 +23,12 @@ re-evaluated on one common held-out key (the per-step losses are noisy estimates
 from __future__ import annotations
 
 import argparse
-import datetime
 import json
 import os
-import platform
-import sys
 import time
 
 import numpy as np
+from _meta import run_metadata
 
 
 def _first_reaching(evals, losses, target):
@@ -129,14 +127,11 @@ def main(argv=None) -> dict:
     seed = int(s["seed"])
     held = jax.jit(lambda p: loss_fn(p, jax.random.PRNGKey(seed + 999))[0])
 
-    res = {"date": datetime.datetime.now().isoformat(timespec="seconds"),
-           "command": " ".join([os.path.basename(sys.executable), *sys.argv]),
-           "device": str(jax.devices()[0]), "device_kind": jax.devices()[0].device_kind,
-           "jax": jax.__version__, "host": platform.node(), "config": a.config,
-           "overrides": a.overrides, "controller": task.setup.controller.name,
-           "tuned": list(task.names), "worlds": W, "duration_s": float(s["duration"]),
-           "start_scale": float(s["start_scale"]), "population": a.population,
-           "methods": {}}
+    res = run_metadata(config=a.config, overrides=a.overrides,
+                       controller=task.setup.controller.name, tuned=list(task.names),
+                       worlds=W, duration_s=float(s["duration"]),
+                       start_scale=float(s["start_scale"]), population=a.population,
+                       methods={})
 
     def save():
         if a.json:
