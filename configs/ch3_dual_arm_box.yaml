@@ -34,6 +34,18 @@ sensors:
   noise: false          # 3.2 adds no sensor noise
 nominal:
   enabled: false        # 3.2 states no model mismatch
+randomize:
+  # Off for the case study (3.2 has one plant). For tuning over a batch of plants:
+  # `armhand tune ... --worlds 2 --set randomize.enabled=true` (benchmarks/RESULTS.md, chapter 3
+  # closed-loop gains over randomized worlds). Not in the thesis: plausible spreads of a
+  # Bioloid-like build and a cardboard box.
+  enabled: false
+  link_mass: [0.9, 1.1]
+  object_mass: [0.8, 1.2]
+  friction: [0.7, 1.3]
+  pad_stiffness: [0.9, 1.1]
+  pad_damping: [0.8, 1.2]
+  joint_damping: [0.8, 1.2]
 controller:
   name: parallel_force                  # planner (3.20) + parallel force/pose control (3.21)
   params:
@@ -101,7 +113,7 @@ tune:
   # loop, at 10 kHz). They are tuned on the plan by `armhand tune-plan` (tune_plan below).
   params: [gains.K_P, gains.K_D, gains.k_F, gains.k_I]
   start_scale: 1.0
-  worlds: 1             # no randomize section: every world is the nominal plant
+  worlds: 1             # randomize off: every world is the nominal plant (see randomize above)
   # a CPU smoke size: 200 steps of 0.1 ms; on 2 CPU cores the gradient compiles in 4 to 9 min
   # (the latter on a busy machine), then 0.4 to 1.5 s per iteration
   duration: 0.02
