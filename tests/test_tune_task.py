@@ -251,40 +251,38 @@ def test_theorem1_term_traces_under_jit():
     assert float(pen(g)) > 0
 
 
-def test_planner_params_and_a_temperature_are_refused_for_a_played_back_plan():
-    """A played-back plan (plan_dt and duration set) never runs the planner in the rollout:
-    its params and the relaxed switches' temperature cannot change the loss."""
-    from armhand_jax.tune.task import check_plan_playback, plays_back_plan
+def test_planner_params_or_a_temperature_make_a_played_back_plan_replan():
+    """A played-back plan (plan_dt and duration set) is the plan of the rollout's own params
+    where tune.params names planner params or a temperature is set; otherwise the built-in
+    plan is kept (no planner work per rollout)."""
+    from armhand_jax.tune.task import plays_back_plan, replans
 
     pb = {"controller": {"name": "parallel_force", "params": {"plan_dt": 1e-3, "duration": 4.0}}}
     assert plays_back_plan(pb)
-    with pytest.raises(ConfigError, match=r"tune.params: \['planner.supervisor.cost_high'\] "
-                                          r"cannot change the loss.*plan_dt"):
-        check_plan_playback(pb, tune_settings({"tune": {
-            "params": ["gains.K_D", "planner.supervisor.cost_high"]}}))
-    with pytest.raises(ConfigError, match="tune.temperature: the relaxed switches"):
-        check_plan_playback(pb, tune_settings({"tune": {"temperature": {"start": 1.0}}}))
-    check_plan_playback(pb, tune_settings({"tune": {"params": ["gains.K_P", "gains.k_I"]}}))
+    assert replans(pb, tune_settings({"tune": {
+        "params": ["gains.K_D", "planner.supervisor.cost_high"]}}))
+    assert replans(pb, tune_settings({"tune": {"temperature": {"start": 1.0}}}))
+    assert not replans(pb, tune_settings({"tune": {"params": ["gains.K_P", "gains.k_I"]}}))
     in_loop = {"controller": {"name": "parallel_force",
                               "params": {"plan_dt": None, "duration": None}}}
     other = {"controller": {"name": "object_impedance", "params": {"plan_dt": 1e-3,
                                                                    "duration": 1.0}}}
     assert not plays_back_plan(in_loop) and not plays_back_plan(other)
-    check_plan_playback(in_loop, tune_settings({"tune": {"params": ["planner.K_o"],
-                                                         "temperature": {"start": 1.0}}}))
+    assert not replans(in_loop, tune_settings({"tune": {"params": ["planner.K_o"],
+                                                        "temperature": {"start": 1.0}}}))
 
 
 def test_ch3_config_tunes_the_parallel_law_gains_with_a_theorem1_term():
     import os
 
     from armhand_jax.config import load_config
-    from armhand_jax.tune.task import check_plan_playback, plays_back_plan
+    from armhand_jax.tune.task import plays_back_plan, replans
 
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     cfg = load_config(os.path.join(root, "configs", "ch3_dual_arm_box.yaml"))
     s = tune_settings(cfg)
     assert plays_back_plan(cfg)
-    check_plan_playback(cfg, s)  # the configured params are all the law's gains
+    assert not replans(cfg, s)  # the configured params are all the law's gains
     assert all(p.startswith("gains.") for p in s["params"]) and s["temperature"] is None
     assert s["theorem1"]["weight"] > 0 and s["loss"]["force"]["weight"] > 0
 

@@ -392,6 +392,11 @@ class ParallelForceParams(NamedTuple):
     gains: ParallelForceGains
     f_d: Array  # (N,) desired normal forces along n (compressive positive)
     planner: Any
+    # A plan to play back in place of the one the controller was built with (the stacked
+    # PlannerOutput of a run with its plan_dt, see :func:`replanner`), or None. Set from
+    # ``planner`` before a rollout (as ``armhand tune`` does), it makes the closed loop a
+    # differentiable function of the planner's params.
+    plan: Any = None
 
 
 class ParallelForceState(NamedTuple):
@@ -496,14 +501,18 @@ def parallel_force(
         from armhand_jax.kinematics import forward_kinematics
 
         g = jax.tree_util.tree_map(log_positive, params.gains)
-        if plan_table is None:
+        table = plan_table if params.plan is None else params.plan
+        if table is not None and plan_dt is None:
+            raise InputError("parallel_force: a plan in the params needs the controller's "
+                             "plan_dt (its sample time)")
+        if table is None:
             ps, out = planner_step(planner_model, params.planner, state.planner, t, dt)
             q_tilde_d = out.q
         else:
             ps = state.planner
-            K = plan_table.q.shape[0]
+            K = table.q.shape[0]
             k = jnp.clip(jnp.floor(t / plan_dt + 1e-9).astype(jnp.int32), 0, K - 1)
-            out = jax.tree_util.tree_map(lambda x: x[k], plan_table)
+            out = jax.tree_util.tree_map(lambda x: x[k], table)
             # hold the last sample past the end of the table (no extrapolation)
             q_tilde_d = out.q + jnp.clip(t - k * plan_dt, 0.0, plan_dt) * out.qdot
         q_d, qd_d = q_tilde_d[:n], out.qdot[:n]
@@ -569,6 +578,60 @@ _CASE_STUDY_KEYS = ("f_d", "K_P", "K_D", "k_F", "k_I", "arm_kp", "arm_kd", "peri
                     "gravity_compensation", "rho0", "planner", "plan_dt", "duration")
 
 
+def _case_problem(system, world, cfg):
+    """The planning problem of a ``from_world`` config: ``(ch3 problem, rho0, the other
+    keys)``."""
+    from armhand_jax.control import check_options
+    from armhand_jax.planner.case_study import ch3_problem
+
+    cfg = dict(cfg or {})
+    check_options(cfg, list(_CASE_STUDY_KEYS), "controller.parallel_force")
+    if world is None:
+        raise InputError("parallel_force needs the planar box world (its contacts and charts)")
+    f_d = cfg.pop("f_d", (2.0, 2.0, 0.2, 0.2))
+    rho0 = cfg.pop("rho0", 0.0)
+    prob = ch3_problem(system, world.meta, world.q0, f_d=f_d, **dict(cfg.pop("planner", {})))
+    return prob, rho0, cfg
+
+
+def replanner(system, world, cfg=None):
+    """``plan_of(planner_params, duration) -> plan`` for the played-back plan of a
+    ``from_world`` config (``plan_dt`` and ``duration`` set): the stacked
+    :class:`~armhand_jax.planner.PlannerOutput` of ``ceil(duration / plan_dt) + 1`` samples
+    from the config's initial state, a traced (differentiable) function of the planner's
+    params. Put it into :attr:`ParallelForceParams.plan` before a rollout and the closed loop
+    (3.21) follows that plan instead of the one built in: the gradient of a closed-loop loss
+    then reaches the planner's gains and thresholds (3.12), (3.16), (3.17).
+
+    The planner is the relaxed model of :func:`armhand_jax.planner.relax.relaxed_ch3_model`:
+    at temperature 0 (no :func:`~armhand_jax.planner.relax.with_temperature`) it is the hard
+    planner whose plan the controller plays back; a temperature in the params smooths its
+    switches. Each step is recomputed in the backward pass (``remat``). The function carries
+    ``weights`` (the planner's W of 3.2.4) and ``task_desired`` (the sigma_hd) for a loss on the
+    plan itself (:func:`armhand_jax.tune.plan.plan_terms`)."""
+    from armhand_jax.planner import plan, planner_init
+    from armhand_jax.planner.relax import relaxed_ch3_model
+
+    prob, rho0, rest = _case_problem(system, world, cfg)
+    plan_dt = rest.get("plan_dt")
+    if plan_dt is None or rest.get("duration") is None:
+        raise InputError("replanner: the controller plays back no plan (set "
+                         "controller.params.plan_dt and duration)")
+    plan_dt = float(plan_dt)
+    model = relaxed_ch3_model(prob, system)
+    q_tilde0 = np.asarray(prob.q_tilde0)
+
+    def plan_of(planner_params, duration: float):
+        steps = int(np.ceil(float(duration) / plan_dt)) + 1
+        st = planner_init(model, jnp.asarray(q_tilde0), None, rho0)
+        return plan(model, planner_params, st, plan_dt, steps, remat=True)[1]
+
+    # what a loss on the plan itself needs (armhand_jax.tune.plan.plan_terms)
+    plan_of.weights = np.asarray(model.weights)
+    plan_of.task_desired = prob.params.task_desired
+    return plan_of
+
+
 def from_world(system, world, cfg=None, period: float | None = None):
     """``(controller, params)`` of the 3.2 case study for a planar box world (the registry's
     ``parallel_force`` factory).
@@ -582,16 +645,7 @@ def from_world(system, world, cfg=None, period: float | None = None):
     With ``plan_dt`` and ``duration`` (s) the plan is precomputed (:func:`precompute_plan`) and
     played back; otherwise the planner runs every control period with T = ``period``.
     """
-    from armhand_jax.control import check_options
-    from armhand_jax.planner.case_study import ch3_problem
-
-    cfg = dict(cfg or {})
-    check_options(cfg, list(_CASE_STUDY_KEYS), "controller.parallel_force")
-    if world is None:
-        raise InputError("parallel_force needs the planar box world (its contacts and charts)")
-    f_d = cfg.pop("f_d", (2.0, 2.0, 0.2, 0.2))
-    rho0 = cfg.pop("rho0", 0.0)
-    prob = ch3_problem(system, world.meta, world.q0, f_d=f_d, **dict(cfg.pop("planner", {})))
+    prob, rho0, cfg = _case_problem(system, world, cfg)
     if "period" not in cfg:  # the engine's control period, else the model timestep
         cfg["period"] = float(period if period is not None else world.mj_model.opt.timestep)
     cfg.setdefault("k_F", (12.5, 12.5, 1.25, 1.25))

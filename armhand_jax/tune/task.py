@@ -64,10 +64,17 @@ a softplus param it would shift a gain of 400 by 0.7, not halve it), and an adam
 relative change of every gain. ``params.json`` holds these log-gains.
 
 ``parallel_force`` playing back a precomputed plan (``controller.params.plan_dt`` and
-``duration`` both set, the 3.2 config) never runs its planner inside the rollout, so the
-planner's params (``planner.*``: K_o, task gains, k_grad, the supervisor's thresholds and rate)
-and a ``tune.temperature`` (the relaxed switches live in the planner) cannot change the loss:
-naming them is refused, and the default ``tune.params`` leaves them out.
+``duration`` both set, the 3.2 config) never runs its planner inside the rollout: the plan it was
+built with does not depend on the tuned params. Where ``tune.params`` names planner params
+(``planner.*``: K_o, k_grad, the supervisor's thresholds and rate (3.12), (3.16), (3.17)) or a
+``tune.temperature`` is set, every rollout plays back the plan of its own params instead
+(:func:`armhand_jax.control.parallel_force.replanner`, put into the params by
+:meth:`TuneTask.full_params`): the planner runs once per rollout at its sample time, outside the
+control loop (it never reads the plant), with the relaxed switches at the temperature of the
+iteration, and the gradient of the closed-loop loss reaches the planner through the plan. The
+validation plays back the hard plan (temperature 0) of the tuned values. The default
+``tune.params`` leaves the planner out. ``planner.task_gains`` (a tuple, one gain per task) is
+not a tunable leaf here (``armhand tune-plan`` tunes it on the plan).
 """
 
 from __future__ import annotations
@@ -119,6 +126,10 @@ TUNE_DEFAULTS: dict = {
         "actuator_effort": {"weight": 0.0, "scale": 1.0},
     },
     "theorem1": None,         # {weight, Phi, k_n, delta, rhos}: parallel_force only
+    # weight of the played-back plan's own loss (the tune_plan section's terms and weights,
+    # each 1 on the start's hard plan over tune.duration, as `armhand tune-plan` scores a
+    # plan): parallel_force with planner params tuned (see the module notes) only
+    "plan_weight": 0.0,
     "diverged_loss": 1.0e6,   # the loss a diverged world counts with (null: left out)
 }
 
@@ -207,6 +218,9 @@ def tune_settings(cfg) -> dict:
         if isinstance(out[k], bool) or not isinstance(out[k], int | float) or not out[k] > 0:
             raise ConfigError(f"tune.{k}: expected a positive number, got {out[k]!r}")
     check_backtrack("tune", out)
+    pw = out["plan_weight"]
+    if isinstance(pw, bool) or not isinstance(pw, int | float) or pw < 0:
+        raise ConfigError(f"tune.plan_weight: expected a non-negative number, got {pw!r}")
     d = out["diverged_loss"]
     if d is not None and (isinstance(d, bool) or not isinstance(d, int | float)
                           or not math.isfinite(d) or d < 0):
@@ -338,18 +352,37 @@ class TuneTask:
     start: dict                # tuned fields at the start (start_scale applied), log-gains
     penalty: Any = None        # params-only loss term (tune.theorem1), gains -> scalar
     representation: str = "log"  # the controller's params: "log" or "softplus" of the gains
+    # (planner params, duration s) -> the plan the rollout plays back (parallel_force.replanner),
+    # or None: the controller's built-in plan (or none)
+    replan: Any = None
+    plan_loss: Any = None      # plan -> its weighted loss (tune.plan_weight applied), or None
 
     @property
     def engine(self):
         return self.setup.engine
 
-    def full_params(self, sub: Mapping) -> Any:
+    def full_params(self, sub: Mapping, temperature=None, duration: float | None = None,
+                    plan: bool = True) -> Any:
         """Controller params with the tuned fields replaced by ``sub`` (log-gains; for a
-        softplus controller each becomes softplus^-1(exp(sub)), see the module notes)."""
+        softplus controller each becomes softplus^-1(exp(sub)), see the module notes).
+
+        ``temperature`` (None: the params' own, 0 in a config: the hard logic) goes into the
+        planner's relaxed switches (:func:`armhand_jax.planner.relax.with_temperature`). Where
+        the task replans (:attr:`replan`, see the module notes) and ``plan`` is true, the params
+        carry the plan of their planner params over ``duration`` s (default
+        ``tune.duration``)."""
         vals = {k: jnp.asarray(v) for k, v in sub.items()}
         if self.representation == "softplus":
             vals = {k: _softplus_param_of_log(v) for k, v in vals.items()}
-        return _replace(self.params_full, vals)
+        params = _replace(self.params_full, vals)
+        if temperature is not None:
+            from armhand_jax.planner.relax import with_temperature
+
+            params = with_temperature(params, temperature)
+        if plan and self.replan is not None:
+            d = float(self.settings["duration"] if duration is None else duration)
+            params = params._replace(plan=self.replan(params.planner, d))
+        return params
 
     def n_logs(self, duration: float | None = None) -> int:
         return self.engine.n_logs_for(float(duration or self.settings["duration"]))
@@ -437,9 +470,7 @@ class TuneTask:
         one = self._one_world()
 
         def world(sub, model, key, T):
-            params = self.full_params(sub)
-            if relaxed:
-                params = with_temperature(params, T)
+            params = self.full_params(sub, T if relaxed else None)
             loss, diverged, terms, _ = one(params, model, key)
             return loss, (diverged, terms)
 
@@ -453,8 +484,11 @@ class TuneTask:
             T = jnp.asarray(0.0 if temperature is None else temperature, jnp.result_type(float))
             value, aux = mean_loss(sub, key, T)
             if pen is not None:  # a function of the gains alone, added outside the worlds
-                p = pen(self.full_params(sub).gains).astype(value.dtype)
+                p = pen(self.full_params(sub, plan=False).gains).astype(value.dtype)
                 value, aux = value + p, {**aux, "term_theorem1": p}
+            if self.plan_loss is not None:  # the plan is the same in every world
+                p = self.plan_loss(self.full_params(sub, T if relaxed else None).plan)
+                value, aux = value + p.astype(value.dtype), {**aux, "term_plan": p}
             return value, aux
 
         return loss
@@ -583,19 +617,14 @@ def plays_back_plan(cfg) -> bool:
         "duration") is not None
 
 
-def check_plan_playback(cfg, settings: Mapping) -> None:
-    """Refuse ``tune.params`` naming planner params and a ``tune.temperature`` for a
-    played-back plan (:func:`plays_back_plan`): they would reach the params, not the rollout."""
+def replans(cfg, settings: Mapping) -> bool:
+    """Whether the rollouts of a played-back plan (:func:`plays_back_plan`) must play back the
+    plan of their own params: ``tune.params`` names planner params or ``tune.temperature`` is
+    set (see the module notes)."""
     if not plays_back_plan(cfg):
-        return
-    hint = ("the plan is computed once and played back (controller.params.plan_dt and "
-            "duration); set both to null to run the planner inside the rollout")
-    dead = [n for n in settings.get("params") or [] if str(n).startswith("planner.")]
-    if dead:
-        raise ConfigError(f"tune.params: {dead} cannot change the loss: {hint}")
-    if settings.get("temperature") is not None:
-        raise ConfigError(f"tune.temperature: the relaxed switches are the planner's, which "
-                          f"the rollout does not run: {hint}")
+        return False
+    named = any(str(n).startswith("planner.") for n in settings.get("params") or [])
+    return named or settings.get("temperature") is not None
 
 
 def build(cfg) -> TuneTask:
@@ -605,7 +634,10 @@ def build(cfg) -> TuneTask:
 
     settings = tune_settings(cfg)
     schedule_from_settings(settings["temperature"], int(settings["iterations"]))  # checks it
-    check_plan_playback(cfg, settings)
+    if settings["plan_weight"] > 0 and not replans(cfg, settings):
+        raise ConfigError("tune.plan_weight: only a played-back plan tuned with planner params "
+                          "(parallel_force, tune.params naming planner.*) has a plan in the "
+                          "rollout to score")
     st = from_config(cfg)
     params = st.params
     fields = _fields(params)
@@ -623,8 +655,47 @@ def build(cfg) -> TuneTask:
     shift = math.log(float(settings["start_scale"]))  # every tuned gain times start_scale
     start = {n: to_log(_get_field(params, n)) + shift for n in names}
     penalty = None if settings["theorem1"] is None else _theorem1_for(st, settings["theorem1"])
-    return TuneTask(setup=st, settings=settings, names=tuple(names), params_full=params,
-                    start=start, penalty=penalty, representation=rep)
+    replan = None
+    if replans(cfg, settings):
+        from armhand_jax.control.parallel_force import replanner
+
+        tup = [n for n in names if isinstance(_get_field(params, n), (tuple, list))]
+        if tup:
+            raise ConfigError(f"tune.params: {tup} is a tuple (one value per task), not a "
+                              f"tunable leaf; tune it on the plan with `armhand tune-plan`")
+        from armhand_jax._util import plain
+
+        replan = replanner(st.nominal, st.world, plain(cfg["controller"].get("params") or {}))
+    task = TuneTask(setup=st, settings=settings, names=tuple(names), params_full=params,
+                    start=start, penalty=penalty, representation=rep, replan=replan)
+    if settings["plan_weight"] > 0:
+        task = dataclasses.replace(task, plan_loss=_plan_loss(task, cfg))
+    return task
+
+
+def _plan_loss(task: TuneTask, cfg):
+    """``plan -> tune.plan_weight x`` the ``tune_plan`` loss of a played-back plan: its terms
+    (:func:`armhand_jax.tune.plan.plan_terms`) weighted by ``tune_plan.loss``, each divided by
+    its value on the start's hard plan over ``tune.duration``."""
+    from armhand_jax.tune.plan import plan_terms, plan_tune_settings
+
+    rp = task.replan
+    w = plan_tune_settings(cfg)["loss"]
+    n_tasks = len(rp.task_desired)
+    if len(w["tasks"]) != n_tasks:
+        raise ConfigError(f"tune_plan.loss.tasks: {len(w['tasks'])} weights for a planner with "
+                          f"{n_tasks} secondary tasks")
+    wt = {"object": w["object"], **{f"task_{i + 1}": w["tasks"][i] for i in range(n_tasks)},
+          "constraint": w["constraint"], "effort": w["effort"]}
+    start = plan_terms(task.full_params(task.start).plan, rp.weights, rp.task_desired)
+    norms = {k: max(float(v), 1e-12) for k, v in start.items()}
+    scale = float(task.settings["plan_weight"])
+
+    def loss(plan):
+        t = plan_terms(plan, rp.weights, rp.task_desired)
+        return scale * sum(wt[k] * t[k] / norms[k] for k in wt if wt[k] > 0)
+
+    return loss
 
 
 def start_from_json(task: TuneTask, path: str, which: str = "params_best") -> dict:
