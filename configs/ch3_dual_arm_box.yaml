@@ -106,11 +106,13 @@ tune:
   # (armhand_jax.tune). The gains are held as logs (value = exp(raw)), so adam moves them by
   # factors. K_P, K_D: the operational rows [x, y, z, rx, ry, rz], shared by the four fingers
   # (a planar finger uses x, z and, with 3 joints, ry); k_F, k_I: one per finger.
-  # Not tuned here: the planner's K_o, k_t, k_grad, the supervisor's C-bar, C-underbar, mu
-  # ((3.12), (3.16), (3.17)) are leaves of the params (planner.*), but the plan (3.20) is
-  # computed once and played back (plan_dt, duration above): they cannot change a rollout, and
-  # `armhand tune` refuses them (set plan_dt and duration to null to run the planner inside the
-  # loop, at 10 kHz). They are tuned on the plan by `armhand tune-plan` (tune_plan below).
+  # Not tuned here: the planner's K_o, k_grad, the supervisor's C-bar, C-underbar, mu ((3.12),
+  # (3.16), (3.17)) are leaves of the params (planner.*). The plan (3.20) is computed once and
+  # played back (plan_dt, duration above); naming planner.* here (or setting a temperature)
+  # makes every rollout play back the plan of its own planner params, so the closed-loop loss
+  # tunes them too, with `plan_weight` adding the plan's own loss (tune_plan.loss; see
+  # armhand_jax.tune.task and benchmarks/RESULTS.md). They are tuned on the plan alone by
+  # `armhand tune-plan` (tune_plan below).
   params: [gains.K_P, gains.K_D, gains.k_F, gains.k_I]
   start_scale: 1.0
   worlds: 1             # randomize off: every world is the nominal plant (see randomize above)
