@@ -57,7 +57,7 @@ def test_the_replanned_hard_plan_is_the_plan_the_controller_was_built_with(task)
 
 def test_the_controllers_output_is_differentiable_in_the_planner_params(task):
     """d(fingertip reference)/d(k_grad, mu) through the replanned plan against central
-    differences (float32: a step of 0.05 in the log gains, 5 % agreement), and finite."""
+    differences (float32: a step of 0.005 in the log values, 5 % agreement), and finite."""
     ctrl = task.setup.controller
     obs = _obs(task)
     state = ctrl.init(task.params_full, obs)
@@ -72,7 +72,7 @@ def test_the_controllers_output_is_differentiable_in_the_planner_params(task):
     for name in ("planner.k_grad", "planner.supervisor.mu"):
         gv = float(g[name])
         assert np.isfinite(gv) and abs(gv) > 0, (name, gv)
-        h = 0.05
+        h = 0.005
         up = {**task.start, name: task.start[name] + h}
         dn = {**task.start, name: task.start[name] - h}
         fd = (float(vg(up)[0]) - float(vg(dn)[0])) / (2 * h)

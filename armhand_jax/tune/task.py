@@ -72,7 +72,9 @@ built with does not depend on the tuned params. Where ``tune.params`` names plan
 :meth:`TuneTask.full_params`): the planner runs once per rollout at its sample time, outside the
 control loop (it never reads the plant), with the relaxed switches at the temperature of the
 iteration, and the gradient of the closed-loop loss reaches the planner through the plan. The
-validation plays back the hard plan (temperature 0) of the tuned values. The default
+validation plays back the hard plan (temperature 0) of the tuned values. The planner's values
+are plain numbers in the params and are tuned as their logs (``params.json`` holds the logs;
+``planner.supervisor.cost_low`` is refused, since a step could take it above cost_high). The default
 ``tune.params`` leaves the planner out. ``planner.task_gains`` (a tuple, one gain per task) is
 not a tunable leaf here (``armhand tune-plan`` tunes it on the plan).
 """
@@ -94,6 +96,8 @@ from armhand_jax.errors import ConfigError, closest_first
 
 LOSS_TERMS = ("position", "orientation", "force", "grasp_cost", "effort", "joint",
               "finger_pose", "internal_force", "actuator_effort")
+
+PLANNER = "planner."  # the prefix of the chapter 3 planner's params (plain values, tuned as logs)
 
 #: How a controller's factory stores its positive gains: ``"softplus"`` (param =
 #: softplus^-1(gain), :func:`armhand_jax.control.base.raw_positive`); a controller not listed
@@ -374,6 +378,8 @@ class TuneTask:
         vals = {k: jnp.asarray(v) for k, v in sub.items()}
         if self.representation == "softplus":
             vals = {k: _softplus_param_of_log(v) for k, v in vals.items()}
+        # the planner's values are plain numbers in the params: tuned as their logs
+        vals = {k: jnp.exp(v) if k.startswith(PLANNER) else v for k, v in vals.items()}
         params = _replace(self.params_full, vals)
         if temperature is not None:
             from armhand_jax.planner.relax import with_temperature
@@ -653,17 +659,28 @@ def build(cfg) -> TuneTask:
     rep = PARAM_REPRESENTATION.get(st.controller.name, "log")
     to_log = _log_of_softplus_param if rep == "softplus" else jnp.asarray
     shift = math.log(float(settings["start_scale"]))  # every tuned gain times start_scale
-    start = {n: to_log(_get_field(params, n)) + shift for n in names}
+    start = {}
+    for n in names:
+        v = _get_field(params, n)
+        if n.startswith(PLANNER):  # plain values in the params (log-gains for the law's)
+            if n == PLANNER + "supervisor.cost_low":
+                raise ConfigError("tune.params: 'planner.supervisor.cost_low' must stay below "
+                                  "cost_high (3.16), which a closed-loop step does not keep; "
+                                  "tune the pair on the plan with `armhand tune-plan`")
+            if isinstance(v, tuple | list):
+                raise ConfigError(f"tune.params: {n!r} is a tuple (one value per task), not a "
+                                  f"tunable leaf; tune it on the plan with `armhand tune-plan`")
+            if np.any(np.asarray(v) <= 0):
+                raise ConfigError(f"tune.params: {n!r} = {v} must be positive to be tuned "
+                                  f"(as its log)")
+            start[n] = jnp.log(jnp.asarray(v)) + shift
+        else:
+            start[n] = to_log(v) + shift
     penalty = None if settings["theorem1"] is None else _theorem1_for(st, settings["theorem1"])
     replan = None
     if replans(cfg, settings):
-        from armhand_jax.control.parallel_force import replanner
-
-        tup = [n for n in names if isinstance(_get_field(params, n), (tuple, list))]
-        if tup:
-            raise ConfigError(f"tune.params: {tup} is a tuple (one value per task), not a "
-                              f"tunable leaf; tune it on the plan with `armhand tune-plan`")
         from armhand_jax._util import plain
+        from armhand_jax.control.parallel_force import replanner
 
         replan = replanner(st.nominal, st.world, plain(cfg["controller"].get("params") or {}))
     task = TuneTask(setup=st, settings=settings, names=tuple(names), params_full=params,
