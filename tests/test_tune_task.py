@@ -106,6 +106,12 @@ def test_world_mean_loss_leaves_out_worlds_with_a_nonfinite_gradient():
     # gradient: mean over worlds 0 and 1 of sqrt(x) / (2 sqrt(a)), finite
     np.testing.assert_allclose(float(g["a"]), (1.0 + np.sqrt(3.0)) / (2 * np.sqrt(a)) / 2,
                                rtol=1e-6)
+    # the spread of the per-world gradient norms over the worlds in the mean (0 and 1)
+    per_world = np.array([1.0, np.sqrt(3.0)]) / (2 * np.sqrt(a))
+    np.testing.assert_allclose(float(aux["grad_norm_world_max"]), per_world.max(), rtol=1e-6)
+    np.testing.assert_allclose(float(aux["grad_norm_world_median"]), per_world.mean(),
+                               rtol=1e-6)
+    assert float(f({"a": jnp.asarray(a)}, key, T)[1]["grad_norm_world_max"]) == 0.0  # no grad
     # the gradient of the plain masked mean is not finite: world 2 poisons it
     from armhand_jax.sim import masked_mean
 

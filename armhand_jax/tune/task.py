@@ -512,8 +512,10 @@ def world_mean_loss(world, mapped, diverged_loss=None):
     Returns ``mean_loss(sub, key, T) -> (loss, aux)``: the mean of the per-world losses over
     all W worlds, each diverged one counted at ``diverged_loss`` (None: the mean over the
     worlds that did not diverge), with ``aux`` holding the counts ``diverged`` and
-    ``nonfinite_grad_worlds``, the mean over the running worlds ``loss_running`` and their
-    masked means ``term_*``. Under differentiation (a ``custom_vjp``) each world's own
+    ``nonfinite_grad_worlds``, the mean over the running worlds ``loss_running``, their
+    masked means ``term_*`` and, under differentiation, the largest and the median norm of the
+    per-world gradients in the mean, ``grad_norm_world_max`` and ``grad_norm_world_median``
+    (0 without a gradient). Under differentiation (a ``custom_vjp``) each world's own
     gradient is taken (``vmap`` of ``value_and_grad``) and the gradient is their mean over the
     worlds that did not diverge and whose gradient is finite (a diverged world's constant has
     none) -- equal to the gradient of the value wherever no world diverged and all gradients
@@ -524,11 +526,21 @@ def world_mean_loss(world, mapped, diverged_loss=None):
     forward = mapped(world)
     with_grad = mapped(jax.value_and_grad(world, has_aux=True))
 
-    def summary(losses, diverged, terms, bad):
+    def summary(losses, diverged, terms, bad, norms=None):
         running = masked_mean(losses, diverged)
         aux = {"diverged": jnp.sum(diverged).astype(losses.dtype),
                "nonfinite_grad_worlds": jnp.sum(bad & ~diverged).astype(losses.dtype),
                "loss_running": running}
+        # the spread of the per-world gradient norms over the worlds in the mean (0 without
+        # a gradient): a mean dominated by a few worlds shows as a max far above the median
+        out = diverged | bad
+        if norms is None:
+            norms = jnp.zeros(losses.shape, losses.dtype)
+        kept = jnp.where(out, jnp.nan, norms)
+        any_kept = ~jnp.all(out)
+        for name, v in (("grad_norm_world_max", jnp.nanmax(kept)),
+                        ("grad_norm_world_median", jnp.nanmedian(kept))):
+            aux[name] = jnp.where(any_kept, v, 0.0).astype(losses.dtype)
         for k, v in terms.items():
             aux[f"term_{k}"] = masked_mean(v, diverged)
         if diverged_loss is None:
@@ -548,7 +560,9 @@ def world_mean_loss(world, mapped, diverged_loss=None):
         for leaf in jax.tree.leaves(g):
             bad = bad | ~jnp.all(jnp.isfinite(leaf.reshape(leaf.shape[0], -1)), axis=1)
         g_mean = jax.tree.map(lambda x: masked_mean(x, diverged | bad), g)
-        return summary(losses, diverged, terms, bad), g_mean
+        sq = sum(jnp.sum(jnp.where(bad[:, None], 0.0, leaf.reshape(leaf.shape[0], -1)) ** 2,
+                         axis=1) for leaf in jax.tree.leaves(g))
+        return summary(losses, diverged, terms, bad, jnp.sqrt(sq).astype(losses.dtype)), g_mean
 
     def bwd(g_mean, ct):
         return (jax.tree.map(lambda x: ct[0] * x, g_mean), None, None)
