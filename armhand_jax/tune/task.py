@@ -643,7 +643,7 @@ def replans(cfg, settings: Mapping) -> bool:
     set (see the module notes)."""
     if not plays_back_plan(cfg):
         return False
-    named = any(str(n).startswith("planner.") for n in settings.get("params") or [])
+    named = any(str(n).startswith(PLANNER) for n in settings.get("params") or [])
     return named or settings.get("temperature") is not None
 
 
@@ -664,7 +664,7 @@ def build(cfg) -> TuneTask:
     names = settings["params"]
     if names is None:
         names = [f for f in fields if _is_inexact(_get_field(params, f))]
-        names = [f for f in names if not (plays_back_plan(cfg) and f.startswith("planner."))]
+        names = [f for f in names if not (plays_back_plan(cfg) and f.startswith(PLANNER))]
     for n in names:
         if n not in fields:
             opts = ", ".join(repr(o) for o in closest_first(str(n), fields))
