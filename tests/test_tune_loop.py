@@ -243,3 +243,33 @@ def test_a_weakly_typed_start_traces_the_gradient_once():
 
     run(loss_fn, {"a": jnp.asarray(0.5)}, {"a": "identity"}, iterations=4, progress=False)
     assert len(traces) == 1
+
+
+def test_peak_device_memory_is_recorded_where_the_device_reports_it(tmp_path, monkeypatch):
+    from armhand_jax.tune import loop
+
+    def loss(p, key):
+        return jnp.sum(p["k"] ** 2), {}
+
+    # the CPU backend reports no memory statistics: the key is absent and the summary None
+    run(loss, {"k": jnp.array([1.0])}, {"k": "log"}, iterations=2, out_dir=str(tmp_path / "a"),
+        progress=False)
+    tune = json.loads((tmp_path / "a" / "tune.json").read_text())
+    assert tune["peak_memory_bytes"] is None
+    assert all("peak_memory_bytes" not in h for h in tune["history"])
+
+    class Dev:  # a GPU-like device whose high-water mark grows with each call
+        calls = 0
+
+        def memory_stats(self):
+            Dev.calls += 1
+            return {"peak_bytes_in_use": 1000 * Dev.calls, "bytes_in_use": 10}
+
+    monkeypatch.setattr(loop.jax, "local_devices", lambda: [Dev(), Dev()])
+    assert loop.peak_memory_bytes() == 2000  # the largest over the devices
+    run(loss, {"k": jnp.array([1.0])}, {"k": "log"}, iterations=3, out_dir=str(tmp_path / "b"),
+        progress=False)
+    tune = json.loads((tmp_path / "b" / "tune.json").read_text())
+    per_it = [h["peak_memory_bytes"] for h in tune["history"]]
+    assert per_it == sorted(per_it) and len(set(per_it)) == 3
+    assert tune["peak_memory_bytes"] == per_it[-1]

@@ -152,7 +152,10 @@ def _tune(args) -> int:
     if hist:
         print(f"tuned {', '.join(task.names)} over {s['worlds']} worlds x {s['duration']} s: "
               f"loss {hist[0]['loss']:.4g} -> {hist[-1]['loss']:.4g} in {len(hist)} iterations "
-              f"({wall:.1f} s); wrote {out}/params.json, tune.json, loss.png")
+              f"({wall:.1f} s"
+              + ("" if tj.get("peak_memory_bytes") is None
+                 else f", peak device memory {tj['peak_memory_bytes'] / 2**30:.2f} GiB")
+              + f"); wrote {out}/params.json, tune.json, loss.png")
     return 0
 
 

@@ -76,6 +76,20 @@ def default_optimizer(learning_rate: float = 0.05,
     return optax.chain(optax.clip_by_global_norm(clip), optax.adam(learning_rate))
 
 
+def peak_memory_bytes() -> int | None:
+    """The largest ``peak_bytes_in_use`` over the local devices since the process started, or
+    None where no device reports it (the CPU backend does not)."""
+    peaks = []
+    for dev in jax.local_devices():
+        try:
+            stats = dev.memory_stats()
+        except Exception:  # a backend without memory statistics
+            stats = None
+        if stats and stats.get("peak_bytes_in_use") is not None:
+            peaks.append(int(stats["peak_bytes_in_use"]))
+    return max(peaks) if peaks else None
+
+
 def _to_host(tree):
     return jax.tree.map(lambda x: np.asarray(x), tree)
 
@@ -246,6 +260,9 @@ def run(
             rec["step_scale"] = step_scale
         if temperature is not None:
             rec["temperature"] = T
+        peak = peak_memory_bytes()
+        if peak is not None:  # the process's device-memory high-water mark so far
+            rec["peak_memory_bytes"] = peak
         rec.update({k: float(v) for k, v in aux.items()})
         history.append(rec)
         if bar is not None:
@@ -284,6 +301,10 @@ def write_outputs(result: TuneResult, out_dir: str, wall_time_s: float | None = 
     if result.history:
         summary["loss_initial"] = result.history[0]["loss"]
         summary["loss_final"] = result.history[-1]["loss"]
+    # peak device memory of the process (None on a backend that does not report it; a resumed
+    # run's figure covers its own process, the history keeps every process's)
+    peaks = [h["peak_memory_bytes"] for h in result.history if "peak_memory_bytes" in h]
+    summary["peak_memory_bytes"] = max(peaks) if peaks else peak_memory_bytes()
     with open(os.path.join(out_dir, "tune.json"), "w") as f:
         json.dump(summary, f, indent=2)
     if result.history:
