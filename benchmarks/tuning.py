@@ -52,7 +52,8 @@ def _gradient_from_run(run_dir, task, s, W, held) -> dict:
         pj = json.load(f)
     rs = pj.get("settings", {})
     for k in ("worlds", "duration", "start_scale", "seed", "loss", "params", "learning_rate",
-              "clip", "backtrack", "backtrack_tolerance", "diverged_loss"):
+              "clip", "backtrack", "backtrack_tolerance", "backtrack_diverged",
+              "diverged_loss"):
         if k in s and json.dumps(rs.get(k), sort_keys=True, default=str) != json.dumps(
                 s[k], sort_keys=True, default=str):
             raise ConfigError(f"--gradient-from {run_dir}: tune.{k} is {rs.get(k)!r} there and "
@@ -114,7 +115,7 @@ def main(argv=None) -> dict:
     from armhand_jax.config import load_config
     from armhand_jax.tune import default_optimizer, run
     from armhand_jax.tune.baselines import optimize
-    from armhand_jax.tune.task import build, params_to_json
+    from armhand_jax.tune.task import backtrack_diverged_worlds, build, params_to_json
 
     cfg = load_config(a.config, a.overrides)
     task = build(cfg)
@@ -152,7 +153,8 @@ def main(argv=None) -> dict:
                 optimizer=default_optimizer(float(s["learning_rate"]), float(s["clip"])),
                 progress=not a.no_progress,
                 backtrack=None if s["backtrack"] is None else float(s["backtrack"]),
-                backtrack_tolerance=float(s["backtrack_tolerance"]))
+                backtrack_tolerance=float(s["backtrack_tolerance"]),
+                backtrack_diverged=backtrack_diverged_worlds(s))
         wall = time.perf_counter() - t0
         best = r.params_best if r.params_best is not None else r.params
         res["methods"]["gradient"] = _gradient_record(

@@ -273,3 +273,32 @@ def test_peak_device_memory_is_recorded_where_the_device_reports_it(tmp_path, mo
     per_it = [h["peak_memory_bytes"] for h in tune["history"]]
     assert per_it == sorted(per_it) and len(set(per_it)) == 3
     assert tune["peak_memory_bytes"] == per_it[-1]
+
+
+def test_a_step_into_more_diverged_worlds_is_rejected_even_where_its_loss_is_lower():
+    # the 5x detuned start: the running worlds score above the constant a diverged world
+    # counts with, so a step that makes every world diverge lowers the batch loss. Loss of a
+    # 4-world batch at a: running worlds score 1e7 (a - 3)^2 / 9, and every world diverges
+    # (each counted at 1e6) once a > 1.2.
+    def loss_fn(p, key):
+        a = p["a"]
+        div = a > 1.2
+        running = 1e7 * (a - 3.0) ** 2 / 9.0
+        return jnp.where(div, 1e6, running), {"diverged": jnp.where(div, 4.0, 0.0)}
+
+    p0, spec = {"a": jnp.asarray(0.0)}, {"a": "identity"}
+    opt = default_optimizer(1.0, 100.0)
+    by_loss = run(loss_fn, p0, spec, iterations=6, optimizer=opt, progress=False,
+                  backtrack=0.5)
+    assert by_loss.history[2]["loss"] == 1e6 and by_loss.history[2]["rejected"] == 0
+    assert by_loss.history[2]["diverged"] == 4.0 and by_loss.best_loss == 1e6
+    both = run(loss_fn, p0, spec, iterations=6, optimizer=opt, progress=False, backtrack=0.5,
+               backtrack_diverged=0.2)
+    h = both.history
+    assert h[2]["rejected"] == 1 and h[2]["diverged"] == 4.0
+    # the best params are those of a running batch, not the all-diverged one
+    assert float(both.params_best["a"]) <= 1.2
+    assert all(x["diverged"] == 0.0 for x in h if not x["rejected"])
+    with pytest.raises(ConfigError, match="backtrack_diverged"):
+        run(loss_fn, p0, spec, iterations=1, progress=False, backtrack=0.5,
+            backtrack_diverged=-1.0)

@@ -14,6 +14,11 @@ from armhand_jax.tune.task import TUNE_DEFAULTS, per_world_loss, tune_settings, 
 def test_defaults_fill_an_absent_tune_section():
     s = tune_settings({})
     assert s["worlds"] == TUNE_DEFAULTS["worlds"] and s["loss"]["force"]["scale"] == 0.1
+    from armhand_jax.tune.task import backtrack_diverged_worlds
+
+    # the fraction of the config is handed to the loop as a count of worlds
+    assert backtrack_diverged_worlds({**s, "worlds": 1024}) == pytest.approx(51.2)
+    assert backtrack_diverged_worlds({**s, "backtrack_diverged": None}) is None
 
 
 @pytest.mark.parametrize(
@@ -25,6 +30,7 @@ def test_defaults_fill_an_absent_tune_section():
         ({"loss": {"force": {"scale": 0}}}, r"tune.loss.force.scale: expected a positive"),
         ({"iterations": -1}, r"tune.iterations: expected a positive integer"),
         ({"learning_rate": "fast"}, r"tune.learning_rate: expected a positive number"),
+        ({"backtrack_diverged": 1.5}, r"tune.backtrack_diverged: expected a fraction"),
     ],
 )
 def test_malformed_tune_sections_name_the_key(tune, match):

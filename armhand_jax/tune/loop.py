@@ -20,7 +20,12 @@ optimises the unconstrained leaves of :mod:`armhand_jax.tune.transforms`:
   and takes the step from there again with the gradient evaluated there. The rejected
   evaluation stays in the history (``rejected``: 1, with the ``step_scale`` in force), so the
   count of rollouts is honest. Without it (this function's default; a config's ``tune.backtrack``
-  defaults to 0.5) every step is taken;
+  defaults to 0.5) every step is taken. With ``backtrack_diverged`` a step is failed as well
+  where its evaluation has more than that many diverged worlds (``aux["diverged"]``) above the
+  best params': a diverged world counts at a constant (``tune.diverged_loss``), and from a start
+  whose running worlds score above that constant (the 5x detuned start over 10 ms scores about
+  1e7 against the constant's 1e6) a step that makes every world diverge would otherwise look
+  like an improvement, and become the best;
 - every ``checkpoint_every`` iterations the whole state (iteration, params, optimizer state,
   history, best params with their optimizer state and gradient, step scale) is written
   atomically to ``out_dir/checkpoint.pkl``; ``resume=True`` continues from it
@@ -129,6 +134,7 @@ def run(
     temperature: Callable[[int], float] | None = None,
     backtrack: float | None = None,
     backtrack_tolerance: float = 1.0,
+    backtrack_diverged: float | None = None,
 ) -> TuneResult:
     """Tune ``params0`` for ``iterations`` steps of ``optimizer`` (default adam + clipping).
 
@@ -143,6 +149,10 @@ def run(
       temperature: an annealing schedule ``i -> T_i`` (:mod:`armhand_jax.tune.anneal`); with
         one, ``loss_fn`` is called as ``loss_fn(params, key, T)`` (T a traced scalar: one
         compilation for the whole schedule) and T is recorded in the history.
+      backtrack: the step-length factor after a failed step (None: every step is taken).
+      backtrack_tolerance: a loss over ``(1 + this)`` times the best is a failed step.
+      backtrack_diverged: more diverged worlds than the best params' plus this is a failed step
+        (None: the diverged count is not looked at); needs ``backtrack``.
     """
     if iterations < 0:
         raise ConfigError(f"tune.iterations must be >= 0, got {iterations}")
@@ -152,6 +162,9 @@ def run(
         raise ConfigError(f"tune.backtrack must be in (0, 1) or null, got {backtrack}")
     if not backtrack_tolerance >= 0.0:
         raise ConfigError(f"tune.backtrack_tolerance must be >= 0, got {backtrack_tolerance}")
+    if backtrack_diverged is not None and not backtrack_diverged >= 0.0:
+        raise ConfigError(f"tune.backtrack_diverged must be >= 0 or null, got "
+                          f"{backtrack_diverged}")
     opt = optimizer or default_optimizer()
     # strongly typed leaves: an update returns strong arrays, and a weakly typed start (a leaf
     # made from a Python float) would make the second iteration compile the gradient again
@@ -162,6 +175,7 @@ def run(
     start, resumed = 0, None
     best_raw, best_it, best_loss = raw, None, float("inf")
     best_state, best_grads, step_scale = opt_state, None, 1.0
+    best_diverged = None  # the diverged-world count of the best params' evaluation
     ckpt_path = os.path.join(out_dir, CHECKPOINT) if out_dir else None
     if out_dir:
         os.makedirs(out_dir, exist_ok=True)
@@ -186,6 +200,7 @@ def run(
         if ck.get("best_grads") is not None:
             best_grads = jax.tree.map(jnp.asarray, ck["best_grads"])
         step_scale = float(ck.get("step_scale", 1.0))
+        best_diverged = ck.get("best_diverged")
 
     def objective(raw_p, key, T):
         if temperature is None:
@@ -224,7 +239,8 @@ def run(
                                 "best_raw": _to_host(best_raw), "best_iteration": best_it,
                                 "best_loss": best_loss, "best_opt_state": _to_host(best_state),
                                 "best_grads": None if best_grads is None
-                                else _to_host(best_grads), "step_scale": step_scale})
+                                else _to_host(best_grads), "step_scale": step_scale,
+                                "best_diverged": best_diverged})
         _atomic_write(ckpt_path, payload)
 
     base = jax.random.PRNGKey(seed)
@@ -240,8 +256,13 @@ def run(
         T = 0.0 if temperature is None else float(temperature(it))
         (loss, aux), grads = grad_fn(raw, key, jnp.asarray(T))
         lv = float(loss)
+        n_div = float(aux["diverged"]) if "diverged" in aux else None
+        more_diverged = (backtrack_diverged is not None and n_div is not None
+                         and best_diverged is not None
+                         and n_div > best_diverged + backtrack_diverged)
         rejected = (backtrack is not None and best_grads is not None
-                    and (not np.isfinite(lv) or lv > (1.0 + backtrack_tolerance) * best_loss))
+                    and (not np.isfinite(lv) or lv > (1.0 + backtrack_tolerance) * best_loss
+                         or more_diverged))
         if rejected:  # back to the best params and their optimizer state, a shorter step
             step_scale *= backtrack
             raw, opt_state, _, _ = apply(best_raw, best_state, best_grads, best_loss,
@@ -250,7 +271,7 @@ def run(
         else:
             if np.isfinite(lv) and lv < best_loss:  # the params evaluated
                 best_raw, best_it, best_loss = raw, it, lv
-                best_state, best_grads = opt_state, grads
+                best_state, best_grads, best_diverged = opt_state, grads, n_div
             raw, opt_state, gnorm, n_bad = apply(raw, opt_state, grads, lv, step_scale)
         loss = lv
         rec = {"iteration": it, "loss": loss, "grad_norm": float(gnorm),

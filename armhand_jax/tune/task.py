@@ -14,6 +14,10 @@ The ``tune`` section of a config (all keys optional; defaults in :data:`TUNE_DEF
       backtrack: 0.5          # a step whose loss is not finite or over (1 + backtrack_tolerance)
       backtrack_tolerance: 1.0  # times the best is rejected and retaken from the best params
                               # at this factor of the step (tune.loop.run); null: never
+      backtrack_diverged: 0.05  # so is a step that makes more than this fraction of the
+                              # worlds diverge beyond the best params' count (null: not looked
+                              # at) -- a diverged world's constant can be below a detuned
+                              # start's loss, where divergence would pass for progress
       checkpoint_every: 5
       seed: 0                 # training worlds and noise; held-out validation uses seed + 1000
       validate_worlds: 4
@@ -114,6 +118,7 @@ TUNE_DEFAULTS: dict = {
     "clip": 1.0,
     "backtrack": 0.5,         # reject a failed step, retake it this much shorter (null: never)
     "backtrack_tolerance": 1.0,  # a loss over (1 + this) x the best is a failed step
+    "backtrack_diverged": 0.05,  # so is this fraction of the worlds more diverged than the best
     "checkpoint_every": 5,
     "seed": 0,
     "validate_worlds": 4,
@@ -164,6 +169,13 @@ def check_backtrack(name: str, out: Mapping) -> None:
     if isinstance(bt, bool) or not isinstance(bt, int | float) or not bt >= 0.0:
         raise ConfigError(f"{name}.backtrack_tolerance: expected a non-negative number, "
                           f"got {bt!r}")
+
+
+def backtrack_diverged_worlds(settings: Mapping) -> float | None:
+    """``tune.backtrack_diverged`` (a fraction of the worlds) as the count of worlds that
+    :func:`armhand_jax.tune.loop.run` takes (None where it is null)."""
+    bd = settings["backtrack_diverged"]
+    return None if bd is None else float(bd) * int(settings["worlds"])
 
 
 def tune_settings(cfg) -> dict:
@@ -222,6 +234,11 @@ def tune_settings(cfg) -> dict:
         if isinstance(out[k], bool) or not isinstance(out[k], int | float) or not out[k] > 0:
             raise ConfigError(f"tune.{k}: expected a positive number, got {out[k]!r}")
     check_backtrack("tune", out)
+    bd = out["backtrack_diverged"]
+    if bd is not None and (isinstance(bd, bool) or not isinstance(bd, int | float)
+                           or not 0.0 <= bd <= 1.0):
+        raise ConfigError(f"tune.backtrack_diverged: expected a fraction of the worlds in "
+                          f"[0, 1] or null, got {bd!r}")
     pw = out["plan_weight"]
     if isinstance(pw, bool) or not isinstance(pw, int | float) or pw < 0:
         raise ConfigError(f"tune.plan_weight: expected a non-negative number, got {pw!r}")
