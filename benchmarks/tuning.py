@@ -53,7 +53,7 @@ def _gradient_from_run(run_dir, task, s, W, held) -> dict:
     rs = pj.get("settings", {})
     for k in ("worlds", "duration", "start_scale", "seed", "loss", "params", "learning_rate",
               "clip", "backtrack", "backtrack_tolerance", "backtrack_diverged",
-              "diverged_loss"):
+              "world_clip", "diverged_loss"):
         if k in s and json.dumps(rs.get(k), sort_keys=True, default=str) != json.dumps(
                 s[k], sort_keys=True, default=str):
             raise ConfigError(f"--gradient-from {run_dir}: tune.{k} is {rs.get(k)!r} there and "

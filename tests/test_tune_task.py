@@ -155,6 +155,33 @@ def test_diverged_loss_must_be_a_finite_non_negative_number_or_null(bad):
     assert tune_settings({})["diverged_loss"] == 1.0e6
 
 
+def test_world_clip_caps_each_world_at_a_multiple_of_the_median_gradient_norm():
+    def world(sub, x, key, T):  # d/da = a x: world 3 is a hundred times the typical one
+        return 0.5 * sub["a"] ** 2 * x + 0.0 * T, (x > 1e3, {"x": x})
+
+    data = jnp.array([1.0, 2.0, 3.0, 100.0, 5e3])  # world 4 diverged: out of the median too
+    a, key, T = 2.0, jax.random.PRNGKey(0), jnp.asarray(0.0)
+    sub = {"a": jnp.asarray(a)}
+    def grad_at(c):
+        f = world_mean_loss(world, _toy_mapped(data), 0.0, c)
+        return jax.grad(lambda s: f(s, key, T)[0])(sub)["a"]
+
+    grad = {c: grad_at(c) for c in (None, 1.0, 1.5, 1e3)}
+    # the mean over the four running worlds of a x, plain: dominated by world 3
+    np.testing.assert_allclose(float(grad[None]), a * (1 + 2 + 3 + 100) / 4, rtol=1e-6)
+    # median of the running worlds' norms 2.5 a: worlds above it count at c x 2.5 a
+    np.testing.assert_allclose(float(grad[1.0]), a * (1 + 2 + 2.5 + 2.5) / 4, rtol=1e-6)
+    np.testing.assert_allclose(float(grad[1.5]), a * (1 + 2 + 3 + 3.75) / 4, rtol=1e-6)
+    np.testing.assert_allclose(float(grad[1e3]), float(grad[None]), rtol=1e-6)
+    # the recorded norms are those before the clip
+    (_, aux), _ = jax.value_and_grad(world_mean_loss(world, _toy_mapped(data), 0.0, 1.0),
+                                     has_aux=True)(sub, key, T)
+    np.testing.assert_allclose(float(aux["grad_norm_world_max"]), 100 * a, rtol=1e-6)
+    with pytest.raises(ConfigError, match="tune.world_clip"):
+        tune_settings({"tune": {"world_clip": 0.0}})
+    assert tune_settings({})["world_clip"] is None
+
+
 def test_world_mean_loss_gradient_is_the_gradient_of_the_mean_when_all_are_finite():
     data = jnp.array([1.0, 3.0, 0.5, 2.0])
     f = world_mean_loss(_toy_world, _toy_mapped(data))

@@ -18,6 +18,8 @@ The ``tune`` section of a config (all keys optional; defaults in :data:`TUNE_DEF
                               # worlds diverge beyond the best params' count (null: not looked
                               # at) -- a diverged world's constant can be below a detuned
                               # start's loss, where divergence would pass for progress
+      world_clip: null        # c > 0: each world's gradient is clipped to c x the median of
+                              # the worlds' gradient norms before the mean (world_mean_loss)
       checkpoint_every: 5
       seed: 0                 # training worlds and noise; held-out validation uses seed + 1000
       validate_worlds: 4
@@ -119,6 +121,7 @@ TUNE_DEFAULTS: dict = {
     "backtrack": 0.5,         # reject a failed step, retake it this much shorter (null: never)
     "backtrack_tolerance": 1.0,  # a loss over (1 + this) x the best is a failed step
     "backtrack_diverged": 0.05,  # so is this fraction of the worlds more diverged than the best
+    "world_clip": None,       # each world's gradient at most this x the median world's
     "checkpoint_every": 5,
     "seed": 0,
     "validate_worlds": 4,
@@ -239,6 +242,11 @@ def tune_settings(cfg) -> dict:
                            or not 0.0 <= bd <= 1.0):
         raise ConfigError(f"tune.backtrack_diverged: expected a fraction of the worlds in "
                           f"[0, 1] or null, got {bd!r}")
+    wc = out["world_clip"]
+    if wc is not None and (isinstance(wc, bool) or not isinstance(wc, int | float)
+                           or not math.isfinite(wc) or not wc > 0):
+        raise ConfigError(f"tune.world_clip: expected a positive number (times the median "
+                          f"world's gradient norm) or null, got {wc!r}")
     pw = out["plan_weight"]
     if isinstance(pw, bool) or not isinstance(pw, int | float) or pw < 0:
         raise ConfigError(f"tune.plan_weight: expected a non-negative number, got {pw!r}")
@@ -499,7 +507,7 @@ class TuneTask:
 
         mean_loss = world_mean_loss(
             world, lambda f: self._mapped(f, n_worlds, seed, mesh, lambda run: run),
-            s["diverged_loss"])
+            s["diverged_loss"], s["world_clip"])
 
         pen = self.penalty
 
@@ -517,7 +525,7 @@ class TuneTask:
         return loss
 
 
-def world_mean_loss(world, mapped, diverged_loss=None):
+def world_mean_loss(world, mapped, diverged_loss=None, world_clip=None):
     """The batch loss of :meth:`TuneTask.loss_fn` with its per-world gradient.
 
     Args:
@@ -525,6 +533,13 @@ def world_mean_loss(world, mapped, diverged_loss=None):
       mapped: ``f -> run(sub, key, T)``, ``f`` mapped over the worlds (outputs batched).
       diverged_loss: the constant loss a diverged world counts with (``tune.diverged_loss``);
         None: diverged worlds are left out of the mean.
+      world_clip: ``tune.world_clip``; None: the plain mean of the per-world gradients. A
+        positive ``c``: each world's gradient is first scaled down to at most ``c`` times the
+        median of the per-world norms (over the worlds in the mean), so that a few worlds with
+        gradients orders of magnitude above the rest (nearly unstable ones) cannot set the
+        direction alone -- at ``c = 1`` every world above the median gets the median's weight.
+        The gradient is then no longer that of the value (the norms recorded in ``aux`` are
+        those before the clip).
 
     Returns ``mean_loss(sub, key, T) -> (loss, aux)``: the mean of the per-world losses over
     all W worlds, each diverged one counted at ``diverged_loss`` (None: the mean over the
@@ -576,10 +591,19 @@ def world_mean_loss(world, mapped, diverged_loss=None):
         bad = jnp.zeros_like(diverged)
         for leaf in jax.tree.leaves(g):
             bad = bad | ~jnp.all(jnp.isfinite(leaf.reshape(leaf.shape[0], -1)), axis=1)
-        g_mean = jax.tree.map(lambda x: masked_mean(x, diverged | bad), g)
         sq = sum(jnp.sum(jnp.where(bad[:, None], 0.0, leaf.reshape(leaf.shape[0], -1)) ** 2,
                          axis=1) for leaf in jax.tree.leaves(g))
-        return summary(losses, diverged, terms, bad, jnp.sqrt(sq).astype(losses.dtype)), g_mean
+        norms = jnp.sqrt(sq)
+        if world_clip is not None:
+            out = diverged | bad
+            med = jnp.nanmedian(jnp.where(out, jnp.nan, norms))
+            cap = jnp.where(jnp.isfinite(med), float(world_clip) * med, jnp.inf)
+            # min(1, cap / norm), without a 0/0 where a world's gradient is zero
+            factor = jnp.where(norms > cap, cap / jnp.where(norms > cap, norms, 1.0), 1.0)
+            g = jax.tree.map(
+                lambda x: x * factor.reshape((-1,) + (1,) * (x.ndim - 1)).astype(x.dtype), g)
+        g_mean = jax.tree.map(lambda x: masked_mean(x, diverged | bad), g)
+        return summary(losses, diverged, terms, bad, norms.astype(losses.dtype)), g_mean
 
     def bwd(g_mean, ct):
         return (jax.tree.map(lambda x: ct[0] * x, g_mean), None, None)
