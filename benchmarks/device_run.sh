@@ -2,8 +2,8 @@
 # The figures of benchmarks/RESULTS.md that need a GPU, in one device session (each step under
 # its own time limit, so a slow one leaves the others their share; every script writes its JSON
 # as it goes). Usage: OUT=dir bash benchmarks/device_run.sh [steps...]
-# steps: planar sweep grad_diag ch5 tune_ch4 tune_ch4_x5 compare_ch4 compare_tuned h100
-# grad_check (default: planar tune_ch4
+# steps: planar sweep grad_diag ch5 ch5_grad tune_ch4 tune_ch4_x5 compare_ch4 compare_tuned
+# h100 grad_check (default: planar tune_ch4
 # ch5 tune_ch4_x5 compare_ch4, in that order)
 set -u
 OUT=${OUT:-runs/device}
@@ -37,6 +37,11 @@ for s in "${steps[@]}"; do
       timeout "${T_CH5:-110}" python3 benchmarks/throughput.py --config configs/ch5_arm_hand.yaml \
         --batch ${CH5_BATCH:-1 1024 8192} --periods 50 --repeats 2 --grad-batch 256 --skip iterations \
         --json "$OUT/throughput_ch5.json" 2>&1 | quiet | tail -30 ;;
+    ch5_grad)  # the chapter 5 gradient of a 1 s rollout (time, memory per world, finiteness)
+      timeout "${T_CH5G:-300}" python3 benchmarks/throughput.py --config configs/ch5_arm_hand.yaml \
+        --batch 1 --grad-batch ${CH5_GRAD_BATCH:-256} --repeats 1 --grad-per-world \
+        --skip mjx physics cpu iterations \
+        --json "$OUT/throughput_ch5_grad.json" 2>&1 | quiet | tail -6 ;;
     tune_ch4|tune_ch4_x5)  # H200: compile ~395 s, then ~1.9 s per iteration (1024 x 0.1 s)
       # the run lives outside $OUT (fresh per call) so that a run cut by its limit resumes from
       # its checkpoint in the next call on the same machine; its files are copied to $OUT.
@@ -92,7 +97,7 @@ for s in "${steps[@]}"; do
         --json "$OUT/throughput_planar.json" 2>&1 | quiet | tail -30 ;;
     grad_check)  # the tuning gradient against central differences, float64, short horizon
       XLA_FLAGS="${GC_XLA_FLAGS:---xla_gpu_autotune_level=0}" \
-      timeout "${T_GC:-420}" python3 benchmarks/grad_check.py configs/ch4_regrasp.yaml \
+      timeout "${T_GC:-560}" python3 benchmarks/grad_check.py configs/ch4_regrasp.yaml \
         --set tune.worlds=${GC_WORLDS:-16} --set tune.duration=${GC_DURATION:-0.05} \
         --json "$OUT/grad_check_ch4.json" 2>&1 | quiet | tail -20 ;;
   esac
