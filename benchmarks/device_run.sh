@@ -50,7 +50,10 @@ for s in "${steps[@]}"; do
       # without backtracking 0.2 diverged at its fourth step in the 2026-12-20 CPU comparison;
       # with it, 0.5 reached 42.8 from 4718 in 12 steps on the CPU (2026-12-21, RESULTS.md)
       scale=0.2; [ "$s" = tune_ch4_x5 ] && scale=5.0
-      dir="${TUNE_ROOT:-runs/device}/$s"
+      # TUNE_WORLD_CLIP=1e-3: every world's gradient one vote (tune.world_clip; on 8 CPU worlds
+      # 2.4x lower loss than the plain mean in 15 iterations, RESULTS.md), in its own folder
+      wc=(); [ -n "${TUNE_WORLD_CLIP:-}" ] && wc=(--set "tune.world_clip=$TUNE_WORLD_CLIP")
+      dir="${TUNE_ROOT:-runs/device}/$s${TUNE_WORLD_CLIP:+_wc$TUNE_WORLD_CLIP}"
       from=(--start-scale $scale)
       if [ "$s" = tune_ch4_x5 ]; then
         # the 5x start diverges in every world within 20 ms (CPU, 2026-12-21), where a
@@ -61,7 +64,7 @@ for s in "${steps[@]}"; do
           --worlds "${TUNE_WORLDS:-1024}" --iterations "${X5_SHORT_ITERS:-10}" --duration 0.01 \
           --set output.log_every=1 --start-scale 5.0 --no-progress --resume \
           --set tune.checkpoint_every=${TUNE_CKPT:-1} --set tune.learning_rate=${TUNE_LR:-0.5} \
-          --out "$dir/short" 2>&1 | quiet | tail -4
+          "${wc[@]}" --out "$dir/short" 2>&1 | quiet | tail -4
         [ -f "$dir/short/params.json" ] || { mkdir -p "$OUT/$s" && cp -r "$dir"/. "$OUT/$s"/; continue; }
         from=(--start "$dir/short/params.json")
       fi
@@ -70,7 +73,7 @@ for s in "${steps[@]}"; do
         --worlds "${TUNE_WORLDS:-1024}" --iterations "${TUNE_ITERS:-50}" \
         --duration "${TUNE_DURATION:-0.1}" "${from[@]}" --no-progress --resume \
         --set tune.checkpoint_every=${TUNE_CKPT:-1} --set tune.learning_rate=${TUNE_LR:-0.5} \
-        --out "$dir" 2>&1 | quiet | tail -8
+        "${wc[@]}" --out "$dir" 2>&1 | quiet | tail -8
       if [ "${VALIDATE:-1}" = 1 ] && [ -f "$dir/params.json" ]; then
         JAX_DEFAULT_MATMUL_PRECISION=${TUNE_PRECISION:-highest} \
         timeout 120 python3 -m armhand_jax.cli validate configs/ch4_regrasp.yaml \
@@ -78,7 +81,7 @@ for s in "${steps[@]}"; do
           --engine "${VALIDATE_ENGINE:-mujoco}" \
           --out "$dir/validate" 2>&1 | quiet | tail -5
       fi
-      mkdir -p "$OUT/$s" && cp -r "$dir"/. "$OUT/$s"/ ;;
+      mkdir -p "$OUT/$(basename "$dir")" && cp -r "$dir"/. "$OUT/$(basename "$dir")"/ ;;
     compare_ch4)
       timeout "${T_CMP:-200}" python3 benchmarks/tuning.py configs/ch4_regrasp.yaml \
         --set tune.worlds=256 --set tune.duration=0.1 --set tune.start_scale=0.2 \
@@ -89,7 +92,9 @@ for s in "${steps[@]}"; do
       timeout "${T_CMP:-400}" python3 benchmarks/tuning.py configs/ch4_regrasp.yaml \
         --set tune.worlds=${TUNE_WORLDS:-1024} --set tune.duration=${TUNE_DURATION:-0.1} \
         --set tune.start_scale=0.2 --set tune.learning_rate=${TUNE_LR:-0.5} \
-        --gradient-from "${TUNE_ROOT:-runs/device}/tune_ch4" --generations ${CMP_GENS:-20} \
+        ${TUNE_WORLD_CLIP:+--set tune.world_clip=$TUNE_WORLD_CLIP} \
+        --gradient-from "${TUNE_ROOT:-runs/device}/tune_ch4${TUNE_WORLD_CLIP:+_wc$TUNE_WORLD_CLIP}" \
+        --generations ${CMP_GENS:-20} \
         --population 16 --no-progress --json "$OUT/tuning_ch4.json" 2>&1 | quiet | tail -15 ;;
     h100)  # the planar closed loop at the largest batch, the CPU pool and the iterations sweep
       timeout "${T_H100:-300}" python3 benchmarks/throughput.py --config configs/ch4_regrasp.yaml \
