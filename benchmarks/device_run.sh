@@ -65,7 +65,8 @@ for s in "${steps[@]}"; do
           --set output.log_every=1 --start-scale 5.0 --no-progress --resume \
           --set tune.checkpoint_every=${TUNE_CKPT:-1} --set tune.learning_rate=${TUNE_LR:-0.5} \
           "${wc[@]}" --out "$dir/short" 2>&1 | quiet | tail -4
-        [ -f "$dir/short/params.json" ] || { mkdir -p "$OUT/$s" && cp -r "$dir"/. "$OUT/$s"/; continue; }
+        [ -f "$dir/short/params.json" ] || {
+          mkdir -p "$OUT/$(basename "$dir")" && cp -r "$dir"/. "$OUT/$(basename "$dir")"/; continue; }
         from=(--start "$dir/short/params.json")
       fi
       JAX_DEFAULT_MATMUL_PRECISION=${TUNE_PRECISION:-highest} \

@@ -115,7 +115,7 @@ def main(argv=None) -> dict:
     from armhand_jax.config import load_config
     from armhand_jax.tune import default_optimizer, run
     from armhand_jax.tune.baselines import optimize
-    from armhand_jax.tune.task import backtrack_diverged_worlds, build, params_to_json
+    from armhand_jax.tune.task import backtrack_args, build, params_to_json
 
     cfg = load_config(a.config, a.overrides)
     task = build(cfg)
@@ -152,9 +152,7 @@ def main(argv=None) -> dict:
         r = run(loss_fn, task.start, spec, iterations=iters, seed=seed,
                 optimizer=default_optimizer(float(s["learning_rate"]), float(s["clip"])),
                 progress=not a.no_progress,
-                backtrack=None if s["backtrack"] is None else float(s["backtrack"]),
-                backtrack_tolerance=float(s["backtrack_tolerance"]),
-                backtrack_diverged=backtrack_diverged_worlds(s))
+                **backtrack_args(s))
         wall = time.perf_counter() - t0
         best = r.params_best if r.params_best is not None else r.params
         res["methods"]["gradient"] = _gradient_record(

@@ -14,11 +14,12 @@ from armhand_jax.tune.task import TUNE_DEFAULTS, per_world_loss, tune_settings, 
 def test_defaults_fill_an_absent_tune_section():
     s = tune_settings({})
     assert s["worlds"] == TUNE_DEFAULTS["worlds"] and s["loss"]["force"]["scale"] == 0.1
-    from armhand_jax.tune.task import backtrack_diverged_worlds
+    from armhand_jax.tune.task import backtrack_args
 
     # the fraction of the config is handed to the loop as a count of worlds
-    assert backtrack_diverged_worlds({**s, "worlds": 1024}) == pytest.approx(51.2)
-    assert backtrack_diverged_worlds({**s, "backtrack_diverged": None}) is None
+    assert backtrack_args({**s, "worlds": 1024})["backtrack_diverged"] == pytest.approx(51.2)
+    assert backtrack_args({**s, "backtrack_diverged": None})["backtrack_diverged"] is None
+    assert backtrack_args(s)["backtrack"] == 0.5 and backtrack_args(s)["backtrack_tolerance"] == 1.0
 
 
 @pytest.mark.parametrize(

@@ -94,7 +94,7 @@ def _tune(args) -> int:
     parallel.initialize_distributed()  # several hosts: the usual environment (README)
     mesh = parallel.device_mesh(args.devices)
     from armhand_jax.tune import default_optimizer, run
-    from armhand_jax.tune.task import backtrack_diverged_worlds, build, params_to_json
+    from armhand_jax.tune.task import backtrack_args, build, params_to_json
 
     cfg = _load(args)
     out = args.out or os.path.join(str(cfg.output.dir), "tune")
@@ -112,9 +112,7 @@ def _tune(args) -> int:
               optimizer=default_optimizer(float(s["learning_rate"]), float(s["clip"])),
               out_dir=out, checkpoint_every=int(s["checkpoint_every"]), resume=args.resume,
               progress=not args.no_progress, temperature=task.schedule(),
-              backtrack=None if s["backtrack"] is None else float(s["backtrack"]),
-              backtrack_tolerance=float(s["backtrack_tolerance"]),
-              backtrack_diverged=backtrack_diverged_worlds(s))
+              **backtrack_args(s))
     wall = time.perf_counter() - t0
     with open(os.path.join(out, "params.json")) as f:
         pj = json.load(f)

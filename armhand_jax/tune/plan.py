@@ -406,6 +406,7 @@ def main(argv=None) -> int:
             jax.config.update("jax_enable_x64", True)
         from armhand_jax.config import load_config
         from armhand_jax.tune.loop import default_optimizer, run
+        from armhand_jax.tune.task import backtrack_args
 
         over = list(a.overrides)
         for flag, key in ((a.iterations, "iterations"), (a.duration, "duration"),
@@ -427,8 +428,7 @@ def main(argv=None) -> int:
                   out_dir=out, checkpoint_every=int(s["checkpoint_every"]), resume=a.resume,
                   progress=not a.no_progress,
                   temperature=schedule_from_settings(s["temperature"], int(s["iterations"])),
-                  backtrack=None if s["backtrack"] is None else float(s["backtrack"]),
-                  backtrack_tolerance=float(s["backtrack_tolerance"]))
+                  **backtrack_args(s))
         best = res.params_best if res.params_best is not None else res.params
         val = {"start": task.evaluate(task.start), "best": task.evaluate(best),
                "note": "hard logic of the thesis (temperature 0); terms are 1 on the start's "

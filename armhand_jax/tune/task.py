@@ -174,11 +174,18 @@ def check_backtrack(name: str, out: Mapping) -> None:
                           f"got {bt!r}")
 
 
-def backtrack_diverged_worlds(settings: Mapping) -> float | None:
-    """``tune.backtrack_diverged`` (a fraction of the worlds) as the count of worlds that
-    :func:`armhand_jax.tune.loop.run` takes (None where it is null)."""
-    bd = settings["backtrack_diverged"]
-    return None if bd is None else float(bd) * int(settings["worlds"])
+def backtrack_args(settings: Mapping) -> dict:
+    """The step-back keywords of :func:`armhand_jax.tune.loop.run` from a checked ``tune`` or
+    ``tune_plan`` section: ``backtrack``, ``backtrack_tolerance`` and, where the section has
+    it, ``backtrack_diverged`` -- a fraction of the worlds there, a count of worlds here
+    (None where null)."""
+    b = settings["backtrack"]
+    out = {"backtrack": None if b is None else float(b),
+           "backtrack_tolerance": float(settings["backtrack_tolerance"])}
+    if "backtrack_diverged" in settings:
+        bd = settings["backtrack_diverged"]
+        out["backtrack_diverged"] = None if bd is None else float(bd) * int(settings["worlds"])
+    return out
 
 
 def tune_settings(cfg) -> dict:
