@@ -37,8 +37,9 @@ for s in "${steps[@]}"; do
       timeout "${T_CH5:-110}" python3 benchmarks/throughput.py --config configs/ch5_arm_hand.yaml \
         --batch ${CH5_BATCH:-1 1024 8192} --periods 50 --repeats 2 --grad-batch 256 --skip iterations \
         --json "$OUT/throughput_ch5.json" 2>&1 | quiet | tail -30 ;;
-    ch5_grad)  # the chapter 5 gradient of a 1 s rollout (time, memory per world, finiteness)
-      timeout "${T_CH5G:-300}" python3 benchmarks/throughput.py --config configs/ch5_arm_hand.yaml \
+    ch5_grad)  # the chapter 5 gradient of a 1 s rollout (time, memory per world, finiteness);
+      # 250 s on an H200 (2026-12-21) did not get through its compilation: a call of its own
+      timeout "${T_CH5G:-560}" python3 benchmarks/throughput.py --config configs/ch5_arm_hand.yaml \
         --batch 1 --grad-batch ${CH5_GRAD_BATCH:-256} --repeats 1 --grad-per-world \
         --skip mjx physics cpu iterations \
         --json "$OUT/throughput_ch5_grad.json" 2>&1 | quiet | tail -6 ;;

@@ -200,14 +200,19 @@ def bench_cpu(st, config, overrides, periods, workers, worlds_per_worker):
 
 
 # ----------------------------------------------------------------------------------------------
-def bench_grad(st, batch, seconds, repeats, devices=1, per_world=False):
+def bench_grad(st, batch, seconds, repeats, devices=1, per_world=False, world_ids=None):
     """Gradient of a rollout loss (final object position error) w.r.t. the pd_hold gains, the
     worlds split over ``devices`` (the mean and its gradient reduced across them by XLA).
 
     ``per_world``: take each world's own gradient (``vmap`` of ``value_and_grad``; the same
     backward pass, the reduction after it) and report how many worlds' gradients are not
     finite, the first such world indices, and whether those worlds had diverged -- the
-    diagnosis of a non-finite batch gradient."""
+    diagnosis of a non-finite batch gradient, with the largest and median per-world gradient
+    norm and each world's norm.
+
+    ``world_ids``: of the ``batch`` worlds (keyed and randomized as for the full batch), take
+    only these -- the same worlds, one by one, that a large batch flagged, on another machine
+    or at another precision."""
     import jax
     import jax.numpy as jnp
     import numpy as np
@@ -220,6 +225,14 @@ def bench_grad(st, batch, seconds, repeats, devices=1, per_world=False):
     n = eng.n_logs_for(seconds)
     keys = world_keys(0, batch)
     models, axes = st.models(batch, 0)
+    if world_ids is not None:
+        ids = np.asarray(world_ids, dtype=int)
+        if ids.min() < 0 or ids.max() >= batch:
+            raise ValueError(f"--grad-world-ids must lie in [0, {batch}), got {world_ids}")
+        models = jax.tree.map(lambda ax, sub: sub if ax is None else jax.tree.map(
+            lambda x: jnp.asarray(x)[ids], sub), axes, models, is_leaf=lambda x: x is None)
+        keys = keys[ids]
+        batch = len(ids)
     models, keys = parallel.place(parallel.pad_worlds((models, keys), (axes, 0), mesh.size),
                                   (axes, 0), mesh)
     q0 = np.asarray(st.world.qpos0)
@@ -239,7 +252,9 @@ def bench_grad(st, batch, seconds, repeats, devices=1, per_world=False):
             g = jax.tree_util.tree_map(lambda x: jnp.mean(x, axis=0), gw)
             bad = sum(jnp.any(~jnp.isfinite(x.reshape(batch, -1)), axis=1).astype(jnp.int32)
                       for x in jax.tree_util.tree_leaves(gw)) > 0
-            return jnp.mean(per), g, bad, div
+            norm = jnp.sqrt(sum(jnp.sum(jnp.square(x.reshape(batch, -1)), axis=1)
+                                for x in jax.tree_util.tree_leaves(gw)))
+            return jnp.mean(per), g, bad, div, norm
 
         g = jax.jit(loss)
     else:
@@ -278,9 +293,16 @@ def bench_grad(st, batch, seconds, repeats, devices=1, per_world=False):
            "temp_bytes_per_world": None if temp is None else temp / per_dev}
     if per_world:
         bad, div = np.asarray(out[2]), np.asarray(out[3])
+        norm = np.asarray(out[4], dtype=float)
+        ok = np.isfinite(norm)
         row.update(nonfinite_worlds=int(bad.sum()), nonfinite_world_ids=np.flatnonzero(bad)[:16]
                    .tolist(), nonfinite_and_diverged=int((bad & div).sum()),
-                   diverged_worlds=int(div.sum()))
+                   diverged_worlds=int(div.sum()),
+                   grad_norm_world_max=float(norm[ok].max()) if ok.any() else None,
+                   grad_norm_world_median=float(np.median(norm[ok])) if ok.any() else None)
+        if world_ids is not None:
+            row.update(world_ids=[int(i) for i in world_ids],
+                       grad_norm_per_world=[float(x) for x in norm])
     return row
 
 
@@ -352,6 +374,9 @@ def main(argv=None) -> dict:
     ap.add_argument("--x64", action="store_true")
     ap.add_argument("--grad-per-world", action="store_true",
                     help="per-world gradients: count the worlds whose gradient is not finite")
+    ap.add_argument("--grad-world-ids", type=int, nargs="+", default=None,
+                    help="with --grad-per-world: of each --grad-batch batch, only these world "
+                         "indices (a flagged world alone, e.g. on the CPU or in float64)")
     ap.add_argument("--matmul-precision", default=None,
                     choices=["default", "high", "highest"],
                     help="jax_default_matmul_precision (GPU float32 products use TF32 passes "
@@ -364,6 +389,8 @@ def main(argv=None) -> dict:
                     help="split the mjx and grad batches over the first N devices (default: "
                          "all); several values sweep the device count (scaling)")
     a = ap.parse_args(argv)
+    if a.grad_world_ids and not a.grad_per_world:
+        ap.error("--grad-world-ids needs --grad-per-world")
 
     import jax
 
@@ -427,11 +454,12 @@ def main(argv=None) -> dict:
                    ["single_thread_world_steps_per_s", "workers", "pool_world_steps_per_s"])
             save()
         if "grad" not in a.skip:
-            r["grad"] = [bench_grad(st, b, gsec, a.repeats, d, a.grad_per_world)
-                         for d in devs for b in gbatch]
+            r["grad"] = [bench_grad(st, b, gsec, a.repeats, d, a.grad_per_world,
+                                    a.grad_world_ids) for d in devs for b in gbatch]
             _table(f"{name}: gradient of a {gsec} s rollout", r["grad"],
                    ["devices", "batch", "compile_s", "grad_s", "finite", "peak_bytes_per_world",
-                    "temp_bytes_per_world", "nonfinite_worlds", "diverged_worlds"])
+                    "temp_bytes_per_world", "nonfinite_worlds", "diverged_worlds",
+                    "grad_norm_world_max"])
             save()
         if "iterations" not in a.skip:
             r["iterations"] = []
