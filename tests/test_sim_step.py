@@ -157,6 +157,48 @@ def test_guard_zeroes_the_gradient_of_flagged_worlds_where_where_alone_gives_nan
 
 
 # ---------------------------------------------------------------------------------------------
+def _mjx_middle_zone(dm, mu, n, t, tsqr, v0, uv, vv, alpha, middle_zone):
+    """The middle-zone terms as mujoco-mjx 3.17.0 computes them inside _LSPoint.create."""
+    t = t + (t == 0) * mujoco.mjMINVAL
+    tsqr = tsqr + (tsqr == 0) * mujoco.mjMINVAL
+    t1 = (uv + alpha * vv) / t
+    t2 = vv / t - (uv + alpha * vv) * t1 / tsqr
+    dm = dm * middle_zone
+    nmt = n - mu * t
+    return (0.5 * jnp.sum(dm * jnp.square(nmt)), jnp.sum(dm * nmt * (v0 - mu * t1)),
+            jnp.sum(dm * (jnp.square(v0 - mu * t1) - nmt * mu * t2)))
+
+
+def test_elliptic_middle_zone_gradient_is_finite_at_a_tiny_tangential_force():
+    """Two contacts of the elliptic cone in float32: one in the middle zone, one outside it
+    whose tangential force is 1e-25 squared (rounding's leftover, not zero). MJX's formula
+    gives the same value, but NaN in the gradient (0 weight times an overflowed 1 / tsqr^2);
+    the port's is finite and equal to MJX's wherever MJX's is finite."""
+    f32 = lambda *x: jnp.asarray(x, jnp.float32)
+    mu, dm = f32(0.5, 0.5), f32(3.0, 3.0)
+
+    def total(fn, u0, uu, uv, vv, v0, alpha):
+        n = u0 + alpha * v0
+        tsqr = uu + alpha * (2 * uv + alpha * vv)
+        pos = tsqr > 0
+        t = jnp.where(pos, jnp.sqrt(jnp.where(pos, tsqr, 1.0)), 0.0)
+        middle = pos & (n < mu * t) & ((mu * n + t) > 0)
+        return sum(fn(dm, mu, n, t, tsqr, v0, uv, vv, alpha, middle))
+
+    args = (f32(0.5, 1.0), f32(4.0, 1e-25), f32(0.3, 0.0), f32(0.2, 0.0), f32(0.1, 0.2),
+            jnp.float32(0.7))
+    grad = lambda fn: jax.value_and_grad(lambda *a: total(fn, *a), argnums=range(6))(*args)
+    v_mjx, g_mjx = grad(_mjx_middle_zone)
+    v, g = grad(sstep._elliptic_middle_zone)
+    assert float(v) == float(v_mjx) and float(v) > 0
+    assert not all(np.all(np.isfinite(x)) for x in g_mjx)  # the failure this guards against
+    for a, b in zip(g, g_mjx, strict=True):
+        assert np.all(np.isfinite(a))
+        ok = np.isfinite(b)
+        np.testing.assert_allclose(np.asarray(a)[ok], np.asarray(b)[ok], rtol=1e-6)
+    assert float(g[5]) != 0.0  # the step's own derivative survives
+
+
 def test_step_refuses_the_cg_solver_and_rk4(world):
     m, _, _ = world
     m2 = mujoco.MjModel.from_xml_string(PINCH_XML.replace(

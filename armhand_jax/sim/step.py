@@ -76,6 +76,34 @@ MJX_VERSION = _check_mjx_version()
 # ----------------------------------------------------------------------------------------------
 # Linesearch and constraint solver with a fixed iteration count
 # ----------------------------------------------------------------------------------------------
+def _elliptic_middle_zone(dm, mu, n, t, tsqr, v0, uv, vv, alpha, middle_zone):
+    """Cost and its first and second derivative along the search direction of the contacts in
+    the middle zone of the elliptic cone (MJX's ``_LSPoint.create``, CGEval in MuJoCo C),
+    summed over contacts. All arguments are per contact, shape ``(n_contacts,)``, except the
+    scalar step ``alpha``: ``n``, ``t`` and ``tsqr`` the normal component, the tangential norm
+    and its square of the cone-scaled constraint force at ``alpha``; ``v0``, ``uv``, ``vv``
+    the search-direction terms; ``dm`` the cone's diagonal weights.
+
+    CHANGED from MJX: the tangential norm divides only in the middle zone. MJX divides by
+    ``t`` and ``tsqr`` in every contact (with ``mjMINVAL`` only where they are exactly zero)
+    and multiplies the result by a zero weight outside the zone. The value is the same, but
+    where ``tsqr`` is tiny and positive (a tangential force that rounding leaves at 1e-20, not
+    0) the reverse pass of ``1 / tsqr`` overflows, and the zero weight's cotangent times
+    infinity is NaN. Outside the zone ``t`` and ``tsqr`` are replaced by 1 before dividing
+    (the double-``where`` trick). Inside it the forward values are MJX's bit for bit."""
+    t_div = jnp.where(middle_zone, t, 1.0)
+    tsqr_div = jnp.where(middle_zone, tsqr, 1.0)
+    n1 = v0
+    t1 = (uv + alpha * vv) / t_div
+    t2 = vv / t_div - (uv + alpha * vv) * t1 / tsqr_div
+    dm = dm * middle_zone
+    nmt = n - mu * t
+    cost = 0.5 * jnp.sum(dm * jnp.square(nmt))
+    deriv_0 = jnp.sum(dm * nmt * (n1 - mu * t1))
+    deriv_1 = jnp.sum(dm * (jnp.square(n1 - mu * t1) - nmt * mu * t2))
+    return cost, deriv_0, deriv_1
+
+
 def _ls_point(
         m: mjx.Model,
         d: mjx.Data,
@@ -89,8 +117,9 @@ def _ls_point(
         uv: jax.Array,
         vv: jax.Array,
 ) -> solver._LSPoint:
-    """MJX's ``solver._LSPoint.create`` (mujoco-mjx 3.17.0), ported with one change marked
-    CHANGED: the tangential force norm of the elliptic cone is gradient-safe at zero."""
+    """MJX's ``solver._LSPoint.create`` (mujoco-mjx 3.17.0), ported with two changes marked
+    CHANGED: the tangential force norm of the elliptic cone is gradient-safe at zero, and its
+    middle-zone terms divide by it only in that zone (:func:`_elliptic_middle_zone`)."""
     # roughly corresponds to CGEval in mujoco/src/engine/engine_solver.c
     if not isinstance(m._impl, mjx_forward.ModelJAX) or not isinstance(d._impl, DataJAX):
         raise ValueError('LSPoint requires JAX backend implementation.')
@@ -136,16 +165,8 @@ def _ls_point(
         quad_c = jax.vmap(jnp.multiply)(quad[efc_elliptic], bottom_zone)
         quad_total += jnp.sum(quad_c, axis=0)
         # elliptic middle zone
-        t += (t == 0) * mujoco.mjMINVAL
-        tsqr += (tsqr == 0) * mujoco.mjMINVAL
-        n1 = v0
-        t1 = (uv + alpha * vv) / t
-        t2 = vv / t - (uv + alpha * vv) * t1 / tsqr
-        dm = ctx.dm * middle_zone
-        nmt = n - mu * t
-        cost = 0.5 * jnp.sum(dm * jnp.square(nmt))
-        deriv_0 = jnp.sum(dm * nmt * (n1 - mu * t1))
-        deriv_1 = jnp.sum(dm * (jnp.square(n1 - mu * t1) - nmt * mu * t2))
+        cost, deriv_0, deriv_1 = _elliptic_middle_zone(ctx.dm, mu, n, t, tsqr, v0, uv, vv,
+                                                       alpha, middle_zone)
     elif m.opt.cone == ConeType.PYRAMIDAL:
         quad = jax.vmap(jnp.multiply)(quad, active)  # only active
         quad_total += jnp.sum(quad, axis=0)
