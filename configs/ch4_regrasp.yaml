@@ -110,3 +110,13 @@ output:
   dir: runs/ch4_regrasp
   log_every: 10
   plots: true
+tune:                         # armhand tune / validate; every other key at its default (README)
+  # One vote per world: each world's gradient scaled to 1e-3 x the median per-world norm
+  # before the mean. The per-world norms of this closed loop spread over four to nine orders
+  # of magnitude (nearly unstable worlds), so the plain mean follows one or two worlds. From
+  # the 0.2x start, 1024 worlds x 0.1 s, 50 iterations: best loss 2192 with the plain mean,
+  # 94.0 with one vote (GPU); 8 worlds: 3255 against 1370 (0.1 s), 4032 against 99.5 (0.05 s).
+  # With 2 worlds one vote is little more than a normalisation, and the quick start does
+  # worse with it at its seed (training 42.8 plain against 75.7, held out 95.5 against 214;
+  # benchmarks/RESULTS.md). null: the plain mean.
+  world_clip: 0.001
