@@ -2,8 +2,8 @@
 # The figures of benchmarks/RESULTS.md that need a GPU, in one device session (each step under
 # its own time limit, so a slow one leaves the others their share; every script writes its JSON
 # as it goes). Usage: OUT=dir bash benchmarks/device_run.sh [steps...]
-# steps: planar sweep grad_diag ch5 ch5_grad tune_ch4 tune_ch4_x5 compare_ch4 compare_tuned
-# h100 grad_check (default: planar tune_ch4
+# steps: planar sweep grad_diag ch5 ch5_grad tune_ch4 tune_ch4_x5 tune_ch4_long compare_ch4
+# compare_tuned h100 grad_check (default: planar tune_ch4
 # ch5 tune_ch4_x5 compare_ch4, in that order)
 set -u
 OUT=${OUT:-runs/device}
@@ -27,7 +27,7 @@ for s in "${steps[@]}"; do
         --batch ${SWEEP_BATCH:-65536} --periods 100 --repeats 3 --iterations 1 2 4 8 \
         --skip mjx physics cpu grad --json "$OUT/throughput_planar_sweep.json" 2>&1 | quiet | tail -12 ;;
     grad_diag)  # the 1 s planar gradient per world, default and highest matmul precision
-      for prec in default highest; do
+      for prec in ${GRAD_PRECISIONS:-default highest}; do
         timeout "${T_GRAD:-280}" python3 benchmarks/throughput.py --config configs/ch4_regrasp.yaml \
           --batch 1 --grad-batch ${GRAD_BATCH:-1024} --repeats 1 --grad-per-world \
           --matmul-precision $prec --skip mjx physics cpu iterations \
@@ -83,6 +83,19 @@ for s in "${steps[@]}"; do
           --engine "${VALIDATE_ENGINE:-mujoco}" \
           --out "$dir/validate" 2>&1 | quiet | tail -5
       fi
+      mkdir -p "$OUT/$(basename "$dir")" && cp -r "$dir"/. "$OUT/$(basename "$dir")"/ ;;
+    tune_ch4_long)  # continue a tuned run on a longer horizon: the one-vote 0.1 s gains of
+      # 2026-12-21 hold over 0.5 s but let the object drift 27 mm over the 3 s regrasp
+      # (RESULTS.md); LONG_FROM: a params.json (default: tune_ch4 with TUNE_WORLD_CLIP's folder)
+      src=${LONG_FROM:-${TUNE_ROOT:-runs/device}/tune_ch4${TUNE_WORLD_CLIP:+_wc$TUNE_WORLD_CLIP}/params.json}
+      wc=(); [ -n "${TUNE_WORLD_CLIP:-}" ] && wc=(--set "tune.world_clip=$TUNE_WORLD_CLIP")
+      dir="${TUNE_ROOT:-runs/device}/tune_ch4_long${TUNE_WORLD_CLIP:+_wc$TUNE_WORLD_CLIP}"
+      JAX_DEFAULT_MATMUL_PRECISION=${TUNE_PRECISION:-highest} \
+      timeout "${T_TUNE:-540}" python3 -m armhand_jax.cli tune configs/ch4_regrasp.yaml \
+        --worlds "${TUNE_WORLDS:-1024}" --iterations "${LONG_ITERS:-20}" \
+        --duration "${LONG_DURATION:-0.5}" --start "$src" --no-progress --resume \
+        --set tune.checkpoint_every=${TUNE_CKPT:-1} --set tune.learning_rate=${LONG_LR:-0.1} \
+        "${wc[@]}" --out "$dir" 2>&1 | quiet | tail -8
       mkdir -p "$OUT/$(basename "$dir")" && cp -r "$dir"/. "$OUT/$(basename "$dir")"/ ;;
     compare_ch4)
       timeout "${T_CMP:-200}" python3 benchmarks/tuning.py configs/ch4_regrasp.yaml \
