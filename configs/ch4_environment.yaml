@@ -12,16 +12,16 @@
 # 833 N/m * 10 mm + 5/6 * 0.49 N = 8.33 + 0.41 = 8.75 N, position error 8.25 mm; dm g = 0.49 N
 # is the weight the controller's 95 % nominal object mass leaves to K_p (exact model: 8.33 N).
 # Each newton of unmodelled vertical force on the object moves h_e by 5/6 N (0.17 mm of
-# height). Measured (CPU MuJoCo, final 0.4 s): this config 10.19 N, but not at rest: finger 1
-# loses its force after the motion stops (contact lost at 3.94 s), the object slides in +x.
-# Frictionless pads (settled): 9.76 N; without noise 9.74 N; without the nominal mismatch
-# 8.77 N; neither 8.70 N (4 % above 8.33 N). The mismatch adds 1.04 N (0.41 N of it the weight
-# term above). The rest is force the fingers apply but the controller does not see: after the
-# motion the pad axes of fingers 1, 2 (4) stand 46-63 deg (18-24 deg) off the contact normal,
-# and a pad measures only its axial component k dl = f_n cos(angle), 3.4-6.4 N below the
-# plant's contact normal force for fingers 1 and 2; the real vertical finger force differs from
-# the pad-based one by +0.34 N (exact model) / -0.81 N (mismatch), and the pad-measured
-# normal-force errors stay at 0.6-1.9 N.
+# height). Measured (CPU MuJoCo, 4 s, final 0.4 s, seed 0): this config 10.25 N (seeds 1, 2:
+# 10.23, 9.94 N), the grasp held throughout; over 6 s it is not at rest (13.0 N in the last
+# 0.4 s, the object 0.7 mm lower). Frictionless pads (world.params.friction=0): 8.93 N
+# against 8.75 N predicted; also without noise 8.77 N (8.74); without the nominal mismatch
+# 8.20 N against the exact model's 8.33 N; neither 8.16 N (8.33). So the impedance's
+# prediction holds within 2 % with frictionless pads, and the 1.5 N above it with mu = 0.1 is
+# the pads' friction, a vertical force the controller neither measures nor models.
+# With the regrasp's k_o = 0.1 (earlier) the object turned by up to 0.59 rad against the
+# surface, the pad axes stood 46-63 deg off the contact normals, and the excess was 1 N even
+# with frictionless pads (9.76 N).
 world:
   name: planar
   object: ellipse
@@ -93,9 +93,16 @@ controller:
     # 16 mm in 0.5 s (k_o = 1e-3: 0.46 mm). Translation: sqrt(K_p/m) = 55 rad/s. Chosen: the
     # bandwidths 8.4 rad/s (k_o = 0.1) and 32 rad/s (K_p = 1e3), critically damped
     # (K_v = 2 sqrt(K m)); with them the regrasp no longer diverges (CPU MuJoCo runs).
-    K_v: [63.0, 63.0, 0.024]
+    # Rotation here: k_o = 3 (bandwidth 46 rad/s), K_v,theta = 2 sqrt(3 x 1.42e-3) = 0.1306.
+    # With the regrasp's k_o = 0.1 the object turns once it meets the surface (0.09 rad at
+    # 2.6 s, 0.43 rad at 3.8 s): the finger-force errors leave a moment that 0.1 N m/rad
+    # hardly resists, finger 1's force runs to zero and the grasp is lost at 3.94 s (a 6 s run
+    # diverges at 4.19 s). k_o = 0.3: 0.38 rad, held for 4 s; 1: 0.12 rad, held for 4 s but
+    # finger 1 below 0.2 N at 5.9 s of a 6 s run; 3: 0.05 rad (seeds 1, 2: 0.07, 0.06), held
+    # for 6 s, orientation within 0.08 rad; 10: 0.08 rad.
+    K_v: [63.0, 63.0, 0.1306]
     K_p: 1000.0
-    k_o: 0.1
+    k_o: 3.0
     f_o: 10.0                 # internal force magnitude (4.2.1)
     # K_q0 (not in the thesis; package default 10): with damping only, the internal motions
     # of the 7-joint arms integrate the 90 % link-mass mismatch into joint drifts of 3-5
@@ -109,8 +116,8 @@ controller:
     # rad limit and joint 4 goes straight at 2.8-3.2 s, the finger lets go and the run diverges
     # (downward motion, CPU MuJoCo). Stiff fingers (2500 1/s^2, critically damped with K_q0 =
     # 100) and soft arms (25) make the arms carry the object: arm joints move by up to 1 rad,
-    # finger joints by at most 0.66 rad (finger 1's distal joint), and the grasp holds until
-    # finger 1 lets go at 3.94 s (a 6 s run diverges at 4.19 s).
+    # finger joints by at most 0.66 rad (finger 1's distal joint); with k_o = 0.1 the grasp
+    # then held until finger 1 let go at 3.94 s, with k_o = 3 (above) it holds throughout.
     null_stiffness: [25, 25, 2500, 2500, 2500, 2500, 2500, 25, 25, 2500, 2500, 2500, 2500, 2500]
     # The joint-limit cost (3.44) of 3.2.4 (+-1.6 rad, k_j = 2, delta = 2.2) in the null space,
     # k_nabla of (3.10): with the soft arms, arm 2's elbow (joint 9) otherwise runs into its
@@ -135,11 +142,13 @@ controller:
     # object impedance balances with K_p times a lag. follow_object: planned feeds the planned
     # motion forward (the fingers damp their velocity relative to the planned contact-point
     # velocity, and get the planned acceleration) and tracks the motion within 0.3-2 mm, but
-    # at the end pose finger 1 (left hand, near the edge of its workspace) loses its force
-    # within 0.3-0.7 s after the motion stops, the object slides 5-8 mm in +x and the grasp is
-    # lost before 4 s (also with pad friction 0, or a pseudo-inverse damping of 0.01);
-    # following the measured object twist (follow_object: measured) removes the fingers'
-    # damping of the object and diverges at 2.5 s. Kept off: the grasp holds until 3.94 s.
+    # with k_o = 0.1 finger 1 lost its force within 0.3-0.7 s after the motion stopped and the
+    # grasp was lost before 4 s (also with pad friction 0, or a pseudo-inverse damping of
+    # 0.01). With k_o = 3 the grasp holds with it too (object error 4.4 mm RMS against 6.9 mm
+    # off), but the interaction force ends at 12.6 N against the 8.75 N predicted (off:
+    # 10.25 N), and the interaction force is what this case is about. Following the measured
+    # object twist (follow_object: measured) removes the fingers' damping of the object and
+    # diverged at 2.5 s (k_o = 0.1). Kept off.
     follow_object: false
     trajectory:               # the task's motion, for the controller (4.2.2)
       displacement: [0.05, -0.10, 0.0]   # downward, see ch4_object_motion.yaml
