@@ -103,12 +103,13 @@ for s in "${steps[@]}"; do
         --set tune.learning_rate=${TUNE_LR:-0.5} --iterations 30 --population 16 --no-progress --json "$OUT/tuning_ch4.json" 2>&1 \
         | quiet | tail -15 ;;
     compare_tuned)  # CMA-ES and random search on the problem of tune_ch4 (run before, same
-      # machine), its run taken as the gradient method: no second ~400 s gradient compilation
+      # machine, or a run folder carried in: GRADIENT_FROM), its run taken as the gradient
+      # method: no second ~400 s gradient compilation
       timeout "${T_CMP:-400}" python3 benchmarks/tuning.py configs/ch4_regrasp.yaml \
         --set tune.worlds=${TUNE_WORLDS:-1024} --set tune.duration=${TUNE_DURATION:-0.1} \
         --set tune.start_scale=0.2 --set tune.learning_rate=${TUNE_LR:-0.5} \
         ${TUNE_WORLD_CLIP:+--set tune.world_clip=$TUNE_WORLD_CLIP} \
-        --gradient-from "${TUNE_ROOT:-runs/device}/tune_ch4${TUNE_WORLD_CLIP:+_wc$TUNE_WORLD_CLIP}" \
+        --gradient-from "${GRADIENT_FROM:-${TUNE_ROOT:-runs/device}/tune_ch4${TUNE_WORLD_CLIP:+_wc$TUNE_WORLD_CLIP}}" \
         --generations ${CMP_GENS:-20} \
         --population 16 --no-progress --json "$OUT/tuning_ch4.json" 2>&1 | quiet | tail -15 ;;
     h100)  # the planar closed loop at the largest batch, the CPU pool and the iterations sweep
