@@ -14,7 +14,8 @@
 # Each newton of unmodelled vertical force on the object moves h_e by 5/6 N (0.17 mm of
 # height). Measured (CPU MuJoCo, 4 s, final 0.4 s, seed 0): this config 10.25 N (seeds 1, 2:
 # 10.23, 9.94 N), the grasp held throughout; over 6 s it is not at rest (13.0 N in the last
-# 0.4 s, the object 0.7 mm lower). Frictionless pads (world.params.friction=0): 8.93 N
+# 0.4 s, the object 0.7 mm lower; frictionless pads: 9.8 N, from 8.9 N at 4 s; a slow drift
+# not explained yet). Frictionless pads (world.params.friction=0): 8.93 N
 # against 8.75 N predicted; also without noise 8.77 N (8.74); without the nominal mismatch
 # 8.20 N against the exact model's 8.33 N; neither 8.16 N (8.33). So the impedance's
 # prediction holds within 2 % with frictionless pads, and the 1.5 N above it with mu = 0.1 is
