@@ -171,7 +171,7 @@ def _mjx_middle_zone(dm, mu, n, t, tsqr, v0, uv, vv, alpha, middle_zone):
 
 def test_elliptic_middle_zone_gradient_is_finite_at_a_tiny_tangential_force():
     """Two contacts of the elliptic cone in float32: one in the middle zone, one outside it
-    whose tangential force is 1e-25 squared (rounding's leftover, not zero). MJX's formula
+    whose squared tangential force is 1e-25 (rounding's leftover, not zero). MJX's formula
     gives the same value, but NaN in the gradient (0 weight times an overflowed 1 / tsqr^2);
     the port's is finite and equal to MJX's wherever MJX's is finite."""
     f32 = lambda *x: jnp.asarray(x, jnp.float32)

@@ -87,7 +87,7 @@ def _elliptic_middle_zone(dm, mu, n, t, tsqr, v0, uv, vv, alpha, middle_zone):
     CHANGED from MJX: the tangential norm divides only in the middle zone. MJX divides by
     ``t`` and ``tsqr`` in every contact (with ``mjMINVAL`` only where they are exactly zero)
     and multiplies the result by a zero weight outside the zone. The value is the same, but
-    where ``tsqr`` is tiny and positive (a tangential force that rounding leaves at 1e-20, not
+    where ``tsqr`` is tiny and positive (a tangential force that rounding leaves at 1e-13, not
     0) the reverse pass of ``1 / tsqr`` overflows, and the zero weight's cotangent times
     infinity is NaN. Outside the zone ``t`` and ``tsqr`` are replaced by 1 before dividing
     (the double-``where`` trick). Inside it the forward values are MJX's bit for bit."""
