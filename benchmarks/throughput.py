@@ -219,6 +219,7 @@ def bench_grad(st, batch, seconds, repeats, devices=1, per_world=False, world_id
 
     from armhand_jax import parallel
     from armhand_jax.sim import world_keys
+    from armhand_jax.tune.loop import tree_norm
 
     mesh = _mesh(devices)
     eng = st.engine
@@ -252,8 +253,7 @@ def bench_grad(st, batch, seconds, repeats, devices=1, per_world=False, world_id
             g = jax.tree_util.tree_map(lambda x: jnp.mean(x, axis=0), gw)
             bad = sum(jnp.any(~jnp.isfinite(x.reshape(batch, -1)), axis=1).astype(jnp.int32)
                       for x in jax.tree_util.tree_leaves(gw)) > 0
-            norm = jnp.sqrt(sum(jnp.sum(jnp.square(x.reshape(batch, -1)), axis=1)
-                                for x in jax.tree_util.tree_leaves(gw)))
+            norm = tree_norm(gw, per_world=True)  # overflow-safe
             return jnp.mean(per), g, bad, div, norm
 
         g = jax.jit(loss)

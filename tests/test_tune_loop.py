@@ -302,3 +302,33 @@ def test_a_step_into_more_diverged_worlds_is_rejected_even_where_its_loss_is_low
     with pytest.raises(ConfigError, match="backtrack_diverged"):
         run(loss_fn, p0, spec, iterations=1, progress=False, backtrack=0.5,
             backtrack_diverged=-1.0)
+
+
+def test_tree_norm_and_the_clip_stay_finite_where_the_squares_overflow():
+    """float32 gradients above 1.8e19 (0.3 s closed loops of nearly unstable worlds): their
+    squares overflow, so the plain norm is inf and optax's clip by it returns a zero step; the
+    loop's norm and clip give the finite norm and the clipped direction."""
+    import optax
+
+    from armhand_jax.tune.loop import clip_by_global_norm, tree_norm
+
+    big = {"a": jnp.asarray([1e20, -3e20], jnp.float32), "b": jnp.asarray(2e20, jnp.float32)}
+    assert not np.isfinite(float(optax.tree_utils.tree_norm(big)))
+    np.testing.assert_allclose(float(tree_norm(big)), np.sqrt(14.0) * 1e20, rtol=1e-6)
+    per = {"a": jnp.asarray([[3e20, 4e20], [0.0, 0.0], [1.0, 2.0]], jnp.float32)}
+    np.testing.assert_allclose(np.asarray(tree_norm(per, per_world=True)),
+                               [5e20, 0.0, np.sqrt(5.0)], rtol=1e-6)
+    assert float(tree_norm({"a": jnp.zeros(3)})) == 0.0
+    assert not np.isfinite(float(tree_norm({"a": jnp.asarray([1.0, jnp.nan])})))
+
+    ours, theirs = clip_by_global_norm(1.0), optax.clip_by_global_norm(1.0)
+    small = {"a": jnp.asarray([0.3, -0.4], jnp.float32), "b": jnp.asarray(2.0, jnp.float32)}
+    for g in (small, jax.tree.map(lambda x: 0.1 * x, small)):  # clipped, and left alone
+        a, b = ours.update(g, ours.init(g))[0], theirs.update(g, theirs.init(g))[0]
+        for k in g:
+            np.testing.assert_array_equal(np.asarray(a[k]), np.asarray(b[k]))
+    assert not np.any(np.asarray(theirs.update(big, theirs.init(big))[0]["a"]))  # zero step
+    out = ours.update(big, ours.init(big))[0]
+    np.testing.assert_allclose(np.asarray(out["a"]), np.array([1.0, -3.0]) / np.sqrt(14.0),
+                               rtol=1e-5)
+    np.testing.assert_allclose(float(tree_norm(out)), 1.0, rtol=1e-5)

@@ -363,3 +363,17 @@ def test_start_from_json_reads_an_earlier_runs_best_params_and_names_what_differ
         start_from_json(task, str(f))
     with pytest.raises(ConfigError, match="cannot read a params.json"):
         start_from_json(task, str(tmp_path / "absent.json"))
+
+
+def test_world_gradient_norms_and_world_clip_stay_finite_where_the_squares_overflow():
+    def world(sub, x, key, T):  # d/da = a x, about 1e20 in float32: squares overflow
+        return 0.5 * sub["a"] ** 2 * x + 0.0 * T, (x < 0, {"x": x})
+
+    data = jnp.asarray([1e20, 2e20, 3e20], jnp.float32)
+    sub, key, T = {"a": jnp.asarray(2.0, jnp.float32)}, jax.random.PRNGKey(0), jnp.asarray(0.0)
+    (_, aux), g = jax.value_and_grad(world_mean_loss(world, _toy_mapped(data), 0.0, 1e-3),
+                                     has_aux=True)(sub, key, T)
+    np.testing.assert_allclose(float(aux["grad_norm_world_max"]), 6e20, rtol=1e-6)
+    np.testing.assert_allclose(float(aux["grad_norm_world_median"]), 4e20, rtol=1e-6)
+    # one vote per world: each capped at 1e-3 x the median norm (4e17), all of them here
+    np.testing.assert_allclose(float(g["a"]), 4e17, rtol=1e-5)

@@ -75,10 +75,50 @@ class TuneResult:
         return np.array([h["loss"] for h in self.history])
 
 
+def tree_norm(tree: Any, per_world: bool = False) -> jax.Array:
+    """The Euclidean norm of all entries of ``tree``; ``per_world``: one norm per index of the
+    leaves' leading (world) axis, shape ``(W,)``.
+
+    Computed as ``m sqrt(sum (x / m)^2)`` with ``m`` the largest ``|x|``, so that entries
+    whose squares overflow (above about 1.8e19 in float32, as the closed-loop gradients of
+    nearly unstable worlds over 0.3 s reach) still give their finite norm. The plain
+    ``sqrt(sum x^2)`` gives inf there, and a clip by it a zero step. A non-finite entry gives
+    a non-finite norm; an all-zero tree gives 0."""
+    leaves = [x for x in jax.tree.leaves(tree) if x.size]
+    if per_world:
+        flat = [x.reshape(x.shape[0], -1) for x in leaves]
+        m = jnp.max(jnp.stack([jnp.max(jnp.abs(f), axis=1) for f in flat]), axis=0)
+        s = jnp.where(m > 0, m, 1.0)
+        return s * jnp.sqrt(sum(jnp.sum(jnp.square(f / s[:, None]), axis=1) for f in flat))
+    m = jnp.max(jnp.stack([jnp.max(jnp.abs(x)) for x in leaves]))
+    s = jnp.where(m > 0, m, 1.0)
+    return s * jnp.sqrt(sum(jnp.sum(jnp.square(x / s)) for x in leaves))
+
+
+def clip_by_global_norm(max_norm: float) -> optax.GradientTransformation:
+    """``optax.clip_by_global_norm`` with the overflow-safe :func:`tree_norm`: updates whose
+    global norm exceeds ``max_norm`` are scaled to it (the same state, an ``EmptyState``, and
+    the same arithmetic wherever the plain norm is finite)."""
+
+    def init(params):
+        del params
+        return optax.EmptyState()
+
+    def update(updates, state, params=None):
+        del params
+        g = tree_norm(updates)
+        trigger = g < max_norm
+        return jax.tree.map(
+            lambda t: jnp.where(trigger, t, (t / g.astype(t.dtype)) * max_norm), updates), state
+
+    return optax.GradientTransformation(init, update)
+
+
 def default_optimizer(learning_rate: float = 0.05,
                       clip: float = 1.0) -> optax.GradientTransformation:
-    """Adam on the unconstrained leaves with global-norm gradient clipping."""
-    return optax.chain(optax.clip_by_global_norm(clip), optax.adam(learning_rate))
+    """Adam on the unconstrained leaves with global-norm gradient clipping
+    (:func:`clip_by_global_norm`, overflow-safe)."""
+    return optax.chain(clip_by_global_norm(clip), optax.adam(learning_rate))
 
 
 def peak_memory_bytes() -> int | None:
@@ -213,7 +253,7 @@ def run(
         finite = jax.tree.map(jnp.isfinite, grads)
         n_bad = sum(jnp.sum(~f) for f in jax.tree.leaves(finite))
         grads = jax.tree.map(lambda g, f: jnp.where(f, g, 0.0), grads, finite)
-        return grads, optax.tree_utils.tree_norm(grads), n_bad
+        return grads, tree_norm(grads), n_bad
 
     @jax.jit
     def grad_stats(grads):

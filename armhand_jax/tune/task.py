@@ -561,6 +561,7 @@ def world_mean_loss(world, mapped, diverged_loss=None, world_clip=None):
     are finite.
     """
     from armhand_jax.sim import masked_mean
+    from armhand_jax.tune.loop import tree_norm
 
     forward = mapped(world)
     with_grad = mapped(jax.value_and_grad(world, has_aux=True))
@@ -598,9 +599,9 @@ def world_mean_loss(world, mapped, diverged_loss=None, world_clip=None):
         bad = jnp.zeros_like(diverged)
         for leaf in jax.tree.leaves(g):
             bad = bad | ~jnp.all(jnp.isfinite(leaf.reshape(leaf.shape[0], -1)), axis=1)
-        sq = sum(jnp.sum(jnp.where(bad[:, None], 0.0, leaf.reshape(leaf.shape[0], -1)) ** 2,
-                         axis=1) for leaf in jax.tree.leaves(g))
-        norms = jnp.sqrt(sq)
+        norms = tree_norm(jax.tree.map(
+            lambda leaf: jnp.where(bad.reshape((-1,) + (1,) * (leaf.ndim - 1)), 0.0, leaf), g),
+            per_world=True)
         if world_clip is not None:
             out = diverged | bad
             med = jnp.nanmedian(jnp.where(out, jnp.nan, norms))
