@@ -11,6 +11,10 @@ mkdir -p "$OUT"
 # one compilation cache for the whole machine session: tune_ch4_x5 after tune_ch4 (the same
 # program, another start) and a resumed run skip the ~400 s compilation of the gradient
 export JAX_COMPILATION_CACHE_DIR=${JAX_CACHE:-/tmp/armhand_jax_cache}
+# TUNE_WORLD_CLIP: tune.world_clip for the tuning steps, over the config's (0.001, one vote per
+# world; null: the plain mean), and a folder of its own (_wc<value>)
+wc=(); [ -n "${TUNE_WORLD_CLIP:-}" ] && wc=(--set "tune.world_clip=$TUNE_WORLD_CLIP")
+wcdir=${TUNE_WORLD_CLIP:+_wc$TUNE_WORLD_CLIP}
 steps=("$@")
 [ ${#steps[@]} -eq 0 ] && steps=(planar tune_ch4 ch5 tune_ch4_x5 compare_ch4)
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader 2>/dev/null
@@ -51,10 +55,7 @@ for s in "${steps[@]}"; do
       # without backtracking 0.2 diverged at its fourth step in the 2026-12-20 CPU comparison;
       # with it, 0.5 reached 42.8 from 4718 in 12 steps on the CPU (2026-12-21, RESULTS.md)
       scale=0.2; [ "$s" = tune_ch4_x5 ] && scale=5.0
-      # TUNE_WORLD_CLIP=1e-3: every world's gradient one vote (tune.world_clip; on 8 CPU worlds
-      # 2.4x lower loss than the plain mean in 15 iterations, RESULTS.md), in its own folder
-      wc=(); [ -n "${TUNE_WORLD_CLIP:-}" ] && wc=(--set "tune.world_clip=$TUNE_WORLD_CLIP")
-      dir="${TUNE_ROOT:-runs/device}/$s${TUNE_WORLD_CLIP:+_wc$TUNE_WORLD_CLIP}"
+      dir="${TUNE_ROOT:-runs/device}/$s$wcdir"
       from=(--start-scale $scale)
       if [ "$s" = tune_ch4_x5 ]; then
         # the 5x start diverges in every world within 20 ms (CPU, 2026-12-21), where a
@@ -87,9 +88,8 @@ for s in "${steps[@]}"; do
     tune_ch4_long)  # continue a tuned run on a longer horizon: the one-vote 0.1 s gains of
       # 2026-12-21 hold over 0.5 s but let the object drift 27 mm over the 3 s regrasp
       # (RESULTS.md); LONG_FROM: a params.json (default: tune_ch4 with TUNE_WORLD_CLIP's folder)
-      src=${LONG_FROM:-${TUNE_ROOT:-runs/device}/tune_ch4${TUNE_WORLD_CLIP:+_wc$TUNE_WORLD_CLIP}/params.json}
-      wc=(); [ -n "${TUNE_WORLD_CLIP:-}" ] && wc=(--set "tune.world_clip=$TUNE_WORLD_CLIP")
-      dir="${TUNE_ROOT:-runs/device}/tune_ch4_long${TUNE_WORLD_CLIP:+_wc$TUNE_WORLD_CLIP}"
+      src=${LONG_FROM:-${TUNE_ROOT:-runs/device}/tune_ch4$wcdir/params.json}
+      dir="${TUNE_ROOT:-runs/device}/tune_ch4_long$wcdir"
       JAX_DEFAULT_MATMUL_PRECISION=${TUNE_PRECISION:-highest} \
       timeout "${T_TUNE:-540}" python3 -m armhand_jax.cli tune configs/ch4_regrasp.yaml \
         --worlds "${TUNE_WORLDS:-1024}" --iterations "${LONG_ITERS:-20}" \
@@ -108,8 +108,7 @@ for s in "${steps[@]}"; do
       timeout "${T_CMP:-400}" python3 benchmarks/tuning.py configs/ch4_regrasp.yaml \
         --set tune.worlds=${TUNE_WORLDS:-1024} --set tune.duration=${TUNE_DURATION:-0.1} \
         --set tune.start_scale=0.2 --set tune.learning_rate=${TUNE_LR:-0.5} \
-        ${TUNE_WORLD_CLIP:+--set tune.world_clip=$TUNE_WORLD_CLIP} \
-        --gradient-from "${GRADIENT_FROM:-${TUNE_ROOT:-runs/device}/tune_ch4${TUNE_WORLD_CLIP:+_wc$TUNE_WORLD_CLIP}}" \
+        "${wc[@]}" --gradient-from "${GRADIENT_FROM:-${TUNE_ROOT:-runs/device}/tune_ch4$wcdir}" \
         --generations ${CMP_GENS:-20} \
         --population 16 --no-progress --json "$OUT/tuning_ch4.json" 2>&1 | quiet | tail -15 ;;
     h100)  # the planar closed loop at the largest batch, the CPU pool and the iterations sweep

@@ -85,14 +85,11 @@ def tree_norm(tree: Any, per_world: bool = False) -> jax.Array:
     ``sqrt(sum x^2)`` gives inf there, and a clip by it a zero step. A non-finite entry gives
     a non-finite norm; an all-zero tree gives 0."""
     leaves = [x for x in jax.tree.leaves(tree) if x.size]
-    if per_world:
-        flat = [x.reshape(x.shape[0], -1) for x in leaves]
-        m = jnp.max(jnp.stack([jnp.max(jnp.abs(f), axis=1) for f in flat]), axis=0)
-        s = jnp.where(m > 0, m, 1.0)
-        return s * jnp.sqrt(sum(jnp.sum(jnp.square(f / s[:, None]), axis=1) for f in flat))
-    m = jnp.max(jnp.stack([jnp.max(jnp.abs(x)) for x in leaves]))
+    flat = [x.reshape(x.shape[0] if per_world else 1, -1) for x in leaves]
+    m = jnp.max(jnp.stack([jnp.max(jnp.abs(f), axis=1) for f in flat]), axis=0)
     s = jnp.where(m > 0, m, 1.0)
-    return s * jnp.sqrt(sum(jnp.sum(jnp.square(x / s)) for x in leaves))
+    norm = s * jnp.sqrt(sum(jnp.sum(jnp.square(f / s[:, None]), axis=1) for f in flat))
+    return norm if per_world else norm[0]
 
 
 def clip_by_global_norm(max_norm: float) -> optax.GradientTransformation:
