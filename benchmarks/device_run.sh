@@ -12,9 +12,12 @@ mkdir -p "$OUT"
 # program, another start) and a resumed run skip the ~400 s compilation of the gradient
 export JAX_COMPILATION_CACHE_DIR=${JAX_CACHE:-/tmp/armhand_jax_cache}
 # TUNE_WORLD_CLIP: tune.world_clip for the tuning steps, over the config's (0.001, one vote per
-# world; null: the plain mean), and a folder of its own (_wc<value>)
+# world; null: the plain mean), and a folder of its own (_wc<value>); TUNE_RESAMPLE likewise
+# for tune.resample (false: one noise key for the whole run, also for compare_tuned's
+# CMA-ES and random search; folder _rs<value>)
 wc=(); [ -n "${TUNE_WORLD_CLIP:-}" ] && wc=(--set "tune.world_clip=$TUNE_WORLD_CLIP")
-wcdir=${TUNE_WORLD_CLIP:+_wc$TUNE_WORLD_CLIP}
+[ -n "${TUNE_RESAMPLE:-}" ] && wc+=(--set "tune.resample=$TUNE_RESAMPLE")
+wcdir=${TUNE_WORLD_CLIP:+_wc$TUNE_WORLD_CLIP}${TUNE_RESAMPLE:+_rs$TUNE_RESAMPLE}
 steps=("$@")
 [ ${#steps[@]} -eq 0 ] && steps=(planar tune_ch4 ch5 tune_ch4_x5 compare_ch4)
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader 2>/dev/null

@@ -44,7 +44,7 @@ def _gradient_from_run(run_dir, task, s, W, held) -> dict:
     Refuses a run whose settings differ from this task's where they change the loss or the
     start (worlds, duration, start scale, seed, loss weights, tuned params, learning rate)."""
     from armhand_jax.errors import ConfigError
-    from armhand_jax.tune.task import params_from_json, params_to_json
+    from armhand_jax.tune.task import TUNE_DEFAULTS, params_from_json, params_to_json
 
     with open(os.path.join(run_dir, "tune.json")) as f:
         tj = json.load(f)
@@ -53,10 +53,11 @@ def _gradient_from_run(run_dir, task, s, W, held) -> dict:
     rs = pj.get("settings", {})
     for k in ("worlds", "duration", "start_scale", "seed", "loss", "params", "learning_rate",
               "clip", "backtrack", "backtrack_tolerance", "backtrack_diverged",
-              "world_clip", "diverged_loss"):
-        if k in s and json.dumps(rs.get(k), sort_keys=True, default=str) != json.dumps(
+              "world_clip", "diverged_loss", "resample"):
+        there = rs.get(k, TUNE_DEFAULTS.get(k))  # a key newer than the run: its default
+        if k in s and json.dumps(there, sort_keys=True, default=str) != json.dumps(
                 s[k], sort_keys=True, default=str):
-            raise ConfigError(f"--gradient-from {run_dir}: tune.{k} is {rs.get(k)!r} there and "
+            raise ConfigError(f"--gradient-from {run_dir}: tune.{k} is {there!r} there and "
                               f"{s[k]!r} here")
     start = params_to_json(task.start)
     if any(not np.allclose(start[k], pj["params_initial"][k]) for k in start):
@@ -151,7 +152,7 @@ def main(argv=None) -> dict:
         t0 = time.perf_counter()
         r = run(loss_fn, task.start, spec, iterations=iters, seed=seed,
                 optimizer=default_optimizer(float(s["learning_rate"]), float(s["clip"])),
-                progress=not a.no_progress,
+                progress=not a.no_progress, resample=bool(s["resample"]),
                 **backtrack_args(s))
         wall = time.perf_counter() - t0
         best = r.params_best if r.params_best is not None else r.params
@@ -164,7 +165,7 @@ def main(argv=None) -> dict:
         t0 = time.perf_counter()
         b = optimize(loss_fn, task.start, spec, method=m, generations=gens,
                      population=a.population, sigma0=a.sigma0, seed=seed,
-                     progress=not a.no_progress)
+                     progress=not a.no_progress, resample=bool(s["resample"]))
         wall = time.perf_counter() - t0
         steps = [x["wall_time_s"] for x in b.history]
         res["methods"][m] = {

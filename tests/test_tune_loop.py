@@ -59,6 +59,37 @@ def test_loop_reduces_a_quadratic_and_records_history(tmp_path):
     np.testing.assert_allclose(params["params"]["k"], np.asarray(res.params["k"]))
 
 
+def test_resample_false_scores_every_iteration_on_iteration_zeros_key():
+    """tune.resample: by default iteration i gets fold_in(PRNGKey(seed), i); with
+    resample=False every iteration gets iteration 0's key, so the loss of the same params is
+    the same at every iteration (common random numbers) and the first iteration is the same
+    in both modes."""
+    def loss(p, key):  # a noisy loss: the key's draw shifts it
+        return jnp.sum(p["k"] ** 2) + jax.random.normal(key), {}
+
+    def keys_seen(resample):
+        seen = []
+
+        def rec(p, key):
+            jax.debug.callback(lambda k: seen.append(np.asarray(k).copy()), key)
+            return loss(p, key)
+
+        # learning rate ~0: the params stay put, so only the key moves the loss
+        res = run(rec, {"k": jnp.array([1.0])}, {"k": "identity"}, iterations=4, seed=3,
+                  optimizer=default_optimizer(1e-12, 1.0), progress=False, resample=resample)
+        return seen, res.losses
+
+    fresh, l_fresh = keys_seen(True)
+    fixed, l_fixed = keys_seen(False)
+    base = jax.random.PRNGKey(3)
+    for i in range(4):
+        np.testing.assert_array_equal(fresh[i], np.asarray(jax.random.fold_in(base, i)))
+        np.testing.assert_array_equal(fixed[i], np.asarray(jax.random.fold_in(base, 0)))
+    assert len({float(x) for x in l_fresh}) == 4      # the noise moves the fresh-key losses
+    np.testing.assert_allclose(l_fixed, l_fixed[0], rtol=1e-6)
+    assert l_fixed[0] == pytest.approx(l_fresh[0], rel=1e-6)
+
+
 def test_an_annealed_temperature_reaches_the_loss_and_resumes_with_the_run(tmp_path):
     """With a schedule the loss gets T_i as a third argument (one compilation for all i), the
     history records it, and a run stopped and resumed sees the same temperatures and ends at

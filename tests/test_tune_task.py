@@ -32,6 +32,7 @@ def test_defaults_fill_an_absent_tune_section():
         ({"iterations": -1}, r"tune.iterations: expected a positive integer"),
         ({"learning_rate": "fast"}, r"tune.learning_rate: expected a positive number"),
         ({"backtrack_diverged": 1.5}, r"tune.backtrack_diverged: expected a fraction"),
+        ({"resample": "no"}, r"tune.resample: expected true or false"),
     ],
 )
 def test_malformed_tune_sections_name_the_key(tune, match):

@@ -49,6 +49,7 @@ def optimize(
     sigma0: float = 0.3,
     seed: int = 0,
     progress: bool = False,
+    resample: bool = True,
 ) -> BaselineResult:
     """Minimise ``loss_fn`` with evosax's CMA-ES or random search started at ``params0``.
 
@@ -58,6 +59,9 @@ def optimize(
       sigma0: initial step size (CMA-ES) / sampling radius (random search), unconstrained units
         (for ``"log"`` leaves, 0.3 is about a 35 % change of a gain).
       population: candidates per generation; each costs one evaluation of ``loss_fn``.
+      resample: the candidates of generation ``g`` share the key ``fold_in(PRNGKey(seed), g)``
+        (the key of the gradient loop's iteration ``g``); False: generation 0's key for all
+        (``tune.resample``, as :func:`armhand_jax.tune.loop.run`).
     """
     from evosax.algorithms import CMA_ES, RandomSearch
 
@@ -98,7 +102,7 @@ def optimize(
         t0 = time.perf_counter()
         k_ask, k_tell = jax.random.split(jax.random.fold_in(es_key, g))
         xs, state = ask(k_ask, state, es_params)
-        fit = fitness(xs, jax.random.fold_in(base, g))
+        fit = fitness(xs, jax.random.fold_in(base, g if resample else 0))
         state, _ = tell(k_tell, xs, fit, state, es_params)
         fit = np.asarray(fit)
         evals += population

@@ -8,7 +8,10 @@ optimises the unconstrained leaves of :mod:`armhand_jax.tune.transforms`:
 - gradients with a non-finite entry are zeroed and counted, and an iteration whose loss is not
   finite makes no update, so the optimizer state never turns non-finite;
 - the key of iteration ``i`` is ``fold_in(PRNGKey(seed), i)``, so a run's result depends only
-  on its seed and settings, not on where it was interrupted;
+  on its seed and settings, not on where it was interrupted; with ``resample=False`` every
+  iteration uses iteration 0's key (common random numbers: the loss is then a deterministic
+  function of the params, so the backtracking test below compares like with like, at the
+  price of fitting one draw of the sensor noise);
 - the params with the lowest loss seen (the params each iteration evaluated, before its update)
   are kept as ``params_best`` with their iteration: a per-iteration loss is that of the params
   going in, so the last update is never evaluated, and a step into divergence (every world
@@ -172,6 +175,7 @@ def run(
     backtrack: float | None = None,
     backtrack_tolerance: float = 1.0,
     backtrack_diverged: float | None = None,
+    resample: bool = True,
 ) -> TuneResult:
     """Tune ``params0`` for ``iterations`` steps of ``optimizer`` (default adam + clipping).
 
@@ -190,6 +194,8 @@ def run(
       backtrack_tolerance: a loss over ``(1 + this)`` times the best is a failed step.
       backtrack_diverged: more diverged worlds than the best params' plus this is a failed step
         (None: the diverged count is not looked at); needs ``backtrack``.
+      resample: a new key every iteration (``fold_in(PRNGKey(seed), i)``); False: iteration
+        0's key for all of them (``tune.resample``).
     """
     if iterations < 0:
         raise ConfigError(f"tune.iterations must be >= 0, got {iterations}")
@@ -289,7 +295,7 @@ def run(
     t_run = time.perf_counter()
     for it in range(start, iterations):
         t0 = time.perf_counter()
-        key = jax.random.fold_in(base, it)
+        key = jax.random.fold_in(base, it if resample else 0)
         T = 0.0 if temperature is None else float(temperature(it))
         (loss, aux), grads = grad_fn(raw, key, jnp.asarray(T))
         lv = float(loss)

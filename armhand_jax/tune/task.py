@@ -20,6 +20,8 @@ The ``tune`` section of a config (all keys optional; defaults in :data:`TUNE_DEF
                               # start's loss, where divergence would pass for progress
       world_clip: null        # c > 0: each world's gradient is clipped to c x the median of
                               # the worlds' gradient norms before the mean (world_mean_loss)
+      resample: true          # a new sensor-noise key every iteration; false: iteration 0's
+                              # key throughout (common random numbers, tune.loop.run)
       checkpoint_every: 5
       seed: 0                 # training worlds and noise; held-out validation uses seed + 1000
       validate_worlds: 4
@@ -122,6 +124,7 @@ TUNE_DEFAULTS: dict = {
     "backtrack_tolerance": 1.0,  # a loss over (1 + this) x the best is a failed step
     "backtrack_diverged": 0.05,  # so is this fraction of the worlds more diverged than the best
     "world_clip": None,       # each world's gradient at most this x the median world's
+    "resample": True,         # a new noise key every iteration (false: iteration 0's for all)
     "checkpoint_every": 5,
     "seed": 0,
     "validate_worlds": 4,
@@ -254,6 +257,8 @@ def tune_settings(cfg) -> dict:
                            or not math.isfinite(wc) or not wc > 0):
         raise ConfigError(f"tune.world_clip: expected a positive number (times the median "
                           f"world's gradient norm) or null, got {wc!r}")
+    if not isinstance(out["resample"], bool):
+        raise ConfigError(f"tune.resample: expected true or false, got {out['resample']!r}")
     pw = out["plan_weight"]
     if isinstance(pw, bool) or not isinstance(pw, int | float) or pw < 0:
         raise ConfigError(f"tune.plan_weight: expected a non-negative number, got {pw!r}")
