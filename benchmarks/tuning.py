@@ -70,6 +70,37 @@ def _gradient_from_run(run_dir, task, s, W, held) -> dict:
                                best)}
 
 
+def _reused_methods(path, res, methods) -> dict:
+    """The records of ``methods`` from an earlier results file of this script (``--reuse``).
+
+    Refuses a file of another problem or machine: its config, overrides (as a set), controller,
+    tuned params, worlds, duration, start and device kind must be this run's, and its held-out
+    loss of the start must equal this run's to a relative 1e-4 (the same problem on the same
+    kind of machine, so that rollouts and wall times compare)."""
+    from armhand_jax.errors import ConfigError
+
+    with open(path) as f:
+        old = json.load(f)
+    for k in ("config", "controller", "tuned", "worlds", "duration_s", "start_scale",
+              "device_kind"):
+        if old.get(k) != res.get(k):
+            raise ConfigError(f"--reuse {path}: {k} is {old.get(k)!r} there and "
+                              f"{res.get(k)!r} here")
+    if sorted(old.get("overrides", [])) != sorted(res["overrides"]):
+        raise ConfigError(f"--reuse {path}: its overrides {old.get('overrides')} are not "
+                          f"this run's {res['overrides']}")
+    lo, ln = float(old["start_heldout_loss"]), float(res["start_heldout_loss"])
+    if not np.isclose(lo, ln, rtol=1e-4, atol=0.0):
+        raise ConfigError(f"--reuse {path}: the start's held-out loss is {lo} there and {ln} "
+                          "here")
+    out = {}
+    for m in methods:
+        if m in old.get("methods", {}):
+            out[m] = {**old["methods"][m], "reused_from": os.path.basename(path),
+                      "reused_run_date": old.get("date")}
+    return out
+
+
 def _gradient_record(h, W, s, wall, best_iteration, heldout, params) -> dict:
     """The gradient method's entry of the results from its loop history ``h``; ``params``
     and ``heldout`` are of the best evaluated params, as the baselines report theirs (the last
@@ -104,6 +135,11 @@ def main(argv=None) -> dict:
                     help="take the gradient method from an `armhand tune` run in DIR (its "
                          "tune.json history and params.json) instead of running it here; the "
                          "run must be of the same config, worlds, duration, start and seed")
+    ap.add_argument("--reuse", default=None, metavar="JSON",
+                    help="take each method of --methods that this earlier results file holds "
+                         "from it instead of running it (same config, overrides, worlds, "
+                         "duration, start and device kind), e.g. to add random search to an "
+                         "earlier gradient/CMA-ES comparison")
     ap.add_argument("--x64", action="store_true")
     ap.add_argument("--json", default=None)
     ap.add_argument("--no-progress", action="store_true")
@@ -144,8 +180,13 @@ def main(argv=None) -> dict:
     l_start = float(held(task.start))
     res["start_heldout_loss"] = l_start
     res["heldout_compile_and_eval_s"] = time.perf_counter() - t0
+    if a.reuse:
+        res["methods"].update(_reused_methods(a.reuse, res, a.methods))
+        save()
 
-    if "gradient" in a.methods and a.gradient_from:
+    if "gradient" in res["methods"]:
+        pass
+    elif "gradient" in a.methods and a.gradient_from:
         res["methods"]["gradient"] = _gradient_from_run(a.gradient_from, task, s, W, held)
         save()
     elif "gradient" in a.methods:
@@ -160,7 +201,7 @@ def main(argv=None) -> dict:
             r.history, W, s, wall, r.best_iteration, float(held(best)), params_to_json(best))
         save()
     for m in ("cma_es", "random_search"):
-        if m not in a.methods:
+        if m not in a.methods or m in res["methods"]:
             continue
         t0 = time.perf_counter()
         b = optimize(loss_fn, task.start, spec, method=m, generations=gens,
@@ -174,7 +215,8 @@ def main(argv=None) -> dict:
             "wall_s": list(np.cumsum(steps)), "total_wall_s": wall,
             "first_step_s (compile)": steps[0] if steps else None,
             "step_s_median": float(np.median(steps[1:])) if len(steps) > 1 else None,
-            "heldout_loss": float(held(b.params)), "params": params_to_json(b.params)}
+            "heldout_loss": float(held(b.params)), "params": params_to_json(b.params),
+            "population": a.population, "sigma0": a.sigma0}
         save()
 
     # who reaches whose best, at what cost

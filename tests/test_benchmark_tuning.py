@@ -1,0 +1,68 @@
+"""The bookkeeping of ``benchmarks/tuning.py``: who reaches whose best, and ``--reuse``."""
+
+import importlib.util
+import json
+import os
+import sys
+
+import pytest
+
+from armhand_jax.errors import ConfigError
+
+_BENCH = os.path.join(os.path.dirname(__file__), os.pardir, "benchmarks")
+
+
+@pytest.fixture(scope="module")
+def tuning():
+    sys.path.insert(0, _BENCH)
+    try:
+        spec = importlib.util.spec_from_file_location("bench_tuning",
+                                                      os.path.join(_BENCH, "tuning.py"))
+        mod = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(mod)
+    finally:
+        sys.path.remove(_BENCH)
+    return mod
+
+
+def test_first_reaching_counts_the_best_so_far(tuning):
+    evals, losses = [16, 32, 48, 64], [5.0, 7.0, 3.0, 4.0]
+    assert tuning._first_reaching(evals, losses, 5.0) == (16, 0)
+    assert tuning._first_reaching(evals, losses, 3.5) == (48, 2)
+    assert tuning._first_reaching(evals, losses, 2.9) == (None, None)
+
+
+def _res(**kw):
+    r = {"config": "configs/ch5_arm_hand.yaml", "controller": "wrist_impedance",
+         "tuned": ["a", "b"], "worlds": 1, "duration_s": 1.0, "start_scale": 1.0,
+         "device_kind": "cpu", "overrides": ["tune.worlds=1", "tune.duration=1.0"],
+         "start_heldout_loss": 383.0413, "date": "2026-12-23T21:17:17",
+         "methods": {"gradient": {"losses": [3.0, 2.0], "evaluations": [1, 2]},
+                     "cma_es": {"losses": [2.5, 1.0], "evaluations": [16, 32]}}}
+    r.update(kw)
+    return r
+
+
+def test_reuse_takes_the_named_methods_it_holds(tuning, tmp_path):
+    p = tmp_path / "old.json"
+    p.write_text(json.dumps(_res()))
+    here = _res(overrides=["tune.duration=1.0", "tune.worlds=1"], methods={})  # order free
+    got = tuning._reused_methods(str(p), here, ["gradient", "random_search"])
+    assert list(got) == ["gradient"]
+    assert got["gradient"]["losses"] == [3.0, 2.0]
+    assert got["gradient"]["reused_from"] == "old.json"
+    assert got["gradient"]["reused_run_date"] == "2026-12-23T21:17:17"
+
+
+@pytest.mark.parametrize("change, key", [
+    ({"worlds": 8}, "worlds"),
+    ({"device_kind": "NVIDIA H100 80GB HBM3"}, "device_kind"),
+    ({"tuned": ["a"]}, "tuned"),
+    ({"overrides": ["tune.worlds=1"]}, "overrides"),
+    ({"start_heldout_loss": 384.0}, "held-out loss"),
+])
+def test_reuse_refuses_another_problem_or_machine(tuning, tmp_path, change, key):
+    p = tmp_path / "old.json"
+    p.write_text(json.dumps(_res()))
+    with pytest.raises(ConfigError, match=key):
+        tuning._reused_methods(str(p), _res(methods={}, **change), ["gradient"])
