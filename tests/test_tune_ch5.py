@@ -69,6 +69,34 @@ def test_actuator_effort_term_reads_the_motor_commands():
     np.testing.assert_allclose(float(loss), 4.0 + 0.5 * 22.5, rtol=1e-6)
 
 
+def test_slip_terms_read_the_arm_stage_and_position_axes_select_world_axes():
+    T = 4
+    slip = jnp.broadcast_to(jnp.asarray([3e-3, 0.0, 4e-3]), (T, 3))  # 5 mm in the wrist frame
+    e_p = jnp.broadcast_to(jnp.asarray([2e-3, 1e-3, 0.0]), (T, 3))
+    log = _log(T=T)._replace(info={"f_nd": _log(T=T).info["f_nd"],
+                                   "object_position_error": e_p,
+                                   "arm": {"object_slip": slip,
+                                           "object_slip_angle": jnp.full((T,), 0.02)}})
+    s = tune_settings({"tune": {"loss": {
+        "slip": {"weight": 2.0, "scale": 1e-3}, "slip_orientation": {"weight": 1.0},
+        "position": {"axes": [1]}, "internal_force": {"weight": 0.0},
+        "effort": {"weight": 0.0}}}})
+    loss, terms = per_world_loss(log, s["loss"])
+    np.testing.assert_allclose(float(terms["slip"]), 25.0, rtol=1e-5)
+    np.testing.assert_allclose(float(terms["slip_orientation"]), 4.0, rtol=1e-5)  # 0.02 / 0.01
+    np.testing.assert_allclose(float(terms["position"]), 1.0, rtol=1e-5)  # y only: 1 mm
+    np.testing.assert_allclose(float(loss), 2 * 25.0 + 4.0 + 1.0, rtol=1e-5)
+    # all axes by default: (2 mm)^2 + (1 mm)^2; the slip terms are off by default
+    _, terms = per_world_loss(log, tune_settings({})["loss"])
+    np.testing.assert_allclose(float(terms["position"]), 5.0, rtol=1e-5)
+    assert "slip" not in terms and "slip_orientation" not in terms
+    # gradient-safe at zero slip (the angle's norm at the identity rotation)
+    g = jax.grad(lambda a: per_world_loss(log._replace(info={
+        "arm": {"object_slip": slip * a, "object_slip_angle": jnp.zeros(T) * a}}),
+        s["loss"])[0])(0.0)
+    assert np.isfinite(float(g))
+
+
 def test_internal_force_term_refuses_set_points_of_another_shape():
     log = _log()
     log = log._replace(info={"f_nd": jnp.ones((4, 2))})
@@ -87,6 +115,12 @@ def test_internal_force_term_refuses_set_points_of_another_shape():
          r"tune.loss.internal_force.weight: expected a non-negative"),
         ({"loss": {"actuator_effort": {"sacle": 1}}},
          r"tune.loss.actuator_effort.sacle: unknown key"),
+        ({"loss": {"slip": {"axes": [1]}}},
+         r"tune.loss.slip.axes: unknown key; valid keys: 'weight', 'scale'$"),
+        ({"loss": {"position": {"axes": [3]}}}, r"tune.loss.position.axes: expected distinct"),
+        ({"loss": {"position": {"axes": [1, 1]}}}, r"tune.loss.position.axes: expected"),
+        ({"loss": {"position": {"axes": "y"}}}, r"tune.loss.position.axes: expected"),
+        ({"loss": {"position": {"axes": [True]}}}, r"tune.loss.position.axes: expected"),
     ],
 )
 def test_malformed_ch5_loss_terms_name_the_key(tune, match):

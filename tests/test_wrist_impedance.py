@@ -507,12 +507,18 @@ def test_wam_grasp_is_held_at_the_set_points_through_the_world_motors():
         if k == 0:  # the planned object pose is the measured one at init
             assert np.linalg.norm(np.asarray(info["object_position_error"])) < 1e-6
             assert float(info["object_orientation_error"]) < 1e-5
+            assert np.linalg.norm(np.asarray(info["arm"]["object_slip"])) < 1e-9
+            assert float(info["arm"]["object_slip_angle"]) < 1e-5
         d.ctrl[:] = np.asarray(cmd.ctrl)
         for _ in range(n_sub):
             mujoco.mj_step(m, d)
     f_n = np.asarray(truth(sensors.raw_from_mujoco(sm, m, d), 0.0).normal_force)
     np.testing.assert_allclose(f_n, [5.0, 5.0, 10.0], atol=0.4)
     assert np.linalg.norm(obj_in_palm() - rel0) < 1e-3
+    # the slip the tuning loss reads is MuJoCo's object-in-palm displacement (measured one
+    # period before the last steps)
+    np.testing.assert_allclose(np.asarray(info["arm"]["object_slip"]), obj_in_palm() - rel0,
+                               atol=5e-5)
     # the info the tuning loss reads (armhand_jax.tune.task): the set points of the symmetric
     # grasp balance already (f_nd = f_desired), the object stays on its plan (5.9)
     np.testing.assert_allclose(np.asarray(info["f_nd"]), [5.0, 5.0, 10.0], rtol=1e-6)

@@ -719,10 +719,16 @@ def wrist_impedance_controller(system, world=None, *, arm=0, arm_period: float =
                      quat_od=quat_mul(target.quat, state.quat_o))
         # q_e: the joints whose kinematics e_p compares with this period's reference; q_r:
         # the commanded joints, one integration step on (the case evaluator's Fig. 5.6)
+        # grasp firmness: the measured object pose in the measured wrist frame against the
+        # pose it had there at init -- position (3,) m, wrist frame, and the angle () of
+        # Q_o,init^-1 Q_a^-1 Q_o -- which compliant motion of the wrist leaves unchanged
+        quat_a = mat_to_quat(R_a)
+        dq_s = quat_mul(quat_conj(state.quat_o), quat_mul(quat_conj(quat_a), obs.object_quat))
         info = {"clik_error": e_p, "h": h, "h_a": h_a, "h_comp": h_comp,
                 "p_d": target.p, "quat_d": target.quat, "p_r": ref.p, "quat_r": ref.quat,
-                "p_a": p_a, "quat_a": mat_to_quat(R_a), "f_cE": f_c, "q_r": out.q_r,
-                "q_e": q_r}
+                "p_a": p_a, "quat_a": quat_a, "f_cE": f_c, "q_r": out.q_r,
+                "q_e": q_r, "object_slip": (obs.object_pos - p_a) @ R_a - state.r_o,
+                "object_slip_angle": 2.0 * jnp.arctan2(safe_norm(dq_s[1:]), jnp.abs(dq_s[0]))}
         return state._replace(ref=ref, clik=xi, vdot_r=vdot_r), out, info
 
     # --- joint tracking -------------------------------------------------------------------

@@ -28,7 +28,8 @@ The ``tune`` section of a config (all keys optional; defaults in :data:`TUNE_DEF
       temperature: null       # {start: 1.0, end: 0.01, schedule: geometric}: relaxed switches
                               # annealed over the run (armhand_jax.tune.anneal); validation: hard
       loss:                   # per-world loss = sum of weight * term (each term is 1 at its scale)
-        position: {weight: 1.0, scale: 1.0e-3}    # mean |p_od - p_o|^2 / scale^2   (m)
+        position: {weight: 1.0, scale: 1.0e-3}    # mean |p_od - p_o|^2 / scale^2   (m);
+                                                  # axes: [1] counts only those world axes
         orientation: {weight: 1.0, scale: 1.0e-2} # mean angle^2 / scale^2         (rad)
         force: {weight: 1.0, scale: 0.1}          # mean normal-force error^2 / scale^2  (N)
         grasp_cost: {weight: 1.0}                 # U(final) / U(initial), (4.8)
@@ -37,6 +38,9 @@ The ``tune`` section of a config (all keys optional; defaults in :data:`TUNE_DEF
         finger_pose: {weight: 1.0, scale: 1.0e-3} # mean |dx_j|^2 / scale^2 (parallel_force)
         internal_force: {weight: 1.0, scale: 0.1} # mean (f_nd - k dl)^2 / scale^2       (N)
         actuator_effort: {weight: 0.0, scale: 1.0} # mean |ctrl|^2 / scale^2 (motor units)
+        slip: {weight: 0.0, scale: 1.0e-3}        # mean |object in the wrist frame - at
+                                                  # init|^2 / scale^2 (m; wrist_impedance)
+        slip_orientation: {weight: 0.0, scale: 1.0e-2}  # its angle^2 / scale^2   (rad)
       theorem1: null          # parallel_force: {weight: 1.0, Phi: 0.01, k_n: 0.0, delta: 0.05,
                               # rhos: null} adds weight * sum over fingers of Theorem 1's
                               # penalty (armhand_jax.control.parallel_force), a params-only term:
@@ -52,7 +56,15 @@ compares the controller's normal-force set points ``f_nd`` (N,) (``wrist_impedan
 self-balancing internal forces of (5.1)) with the plant's pad forces k dl of the log
 (``normal_force``, truth, not the 40 Hz held measurement), and ``actuator_effort`` reads the
 log's ``ctrl`` (controllers that command through the world's motors, such as
-``wrist_impedance`` on the WAM, whose ``tau`` is zero). A
+``wrist_impedance`` on the WAM, whose ``tau`` is zero). ``slip`` and ``slip_orientation`` read
+``object_slip`` and ``object_slip_angle`` (``wrist_impedance``'s arm stage): the measured object
+pose in the measured wrist frame against the pose it had there at init, the grasp's firmness
+apart from where the wrist is. Under the human push of 5.2 the wrist is meant to comply, so the
+position term against the planned object pose (5.9) counts compliance as error and rewards a
+stiffer wrist; ``position.axes`` restricts it to the world axes the impedance filter does not
+see (``[1]``, the y axis, in the 5.2 config), and the slip terms keep the grasp. A stage's info
+is read where the controller's top level lacks the key; it must be the base rate's (a slower
+stage's info is zero between its updates). A
 term whose info is absent is skipped, and a weight of 0 switches a term off. The loss of a
 batch is the mean over its worlds with each diverged world counted at ``diverged_loss``, a
 constant: a diverged world's NaN reaches neither the loss nor its gradient (double-``where``),
@@ -103,7 +115,7 @@ from armhand_jax.config import _plain
 from armhand_jax.errors import ConfigError, closest_first
 
 LOSS_TERMS = ("position", "orientation", "force", "grasp_cost", "effort", "joint",
-              "finger_pose", "internal_force", "actuator_effort")
+              "finger_pose", "internal_force", "actuator_effort", "slip", "slip_orientation")
 
 PLANNER = "planner."  # the prefix of the chapter 3 planner's params (plain values, tuned as logs)
 
@@ -139,6 +151,8 @@ TUNE_DEFAULTS: dict = {
         "finger_pose": {"weight": 1.0, "scale": 1e-3},
         "internal_force": {"weight": 1.0, "scale": 0.1},
         "actuator_effort": {"weight": 0.0, "scale": 1.0},
+        "slip": {"weight": 0.0, "scale": 1e-3},
+        "slip_orientation": {"weight": 0.0, "scale": 1e-2},
     },
     "theorem1": None,         # {weight, Phi, k_n, delta, rhos}: parallel_force only
     # weight of the played-back plan's own loss (the tune_plan section's terms and weights,
@@ -205,15 +219,27 @@ def tune_settings(cfg) -> dict:
                 if not isinstance(spec, Mapping):
                     raise ConfigError(f"tune.loss.{term}: expected {{weight, scale}}, got {spec!r}")
                 for kk, vv in spec.items():
+                    if term == "position" and kk == "axes":
+                        if vv is not None and (
+                                not isinstance(vv, list | tuple) or not vv
+                                or any(isinstance(a, bool) or a not in (0, 1, 2) for a in vv)
+                                or len(set(vv)) != len(vv)):
+                            raise ConfigError(f"tune.loss.position.axes: expected distinct "
+                                              f"world axes among 0, 1, 2 (x, y, z) or null, "
+                                              f"got {vv!r}")
+                        continue
                     if kk not in ("weight", "scale"):
+                        valid = "'weight', 'scale'" + (", 'axes'" if term == "position" else "")
                         raise ConfigError(f"tune.loss.{term}.{kk}: unknown key; valid keys: "
-                                          "'weight', 'scale'")
+                                          f"{valid}")
                     if isinstance(vv, bool) or not isinstance(vv, int | float) or vv < 0 or (
                             kk == "scale" and vv == 0):
                         raise ConfigError(f"tune.loss.{term}.{kk}: expected a "
                                           f"{'positive' if kk == 'scale' else 'non-negative'} "
                                           f"number, got {vv!r}")
-                out["loss"][term].update({kk: float(vv) for kk, vv in spec.items()})
+                out["loss"][term].update({kk: (None if vv is None else [int(a) for a in vv])
+                                          if kk == "axes" else float(vv)
+                                          for kk, vv in spec.items()})
         elif k == "theorem1" and v is not None:
             if not isinstance(v, Mapping):
                 raise ConfigError(f"tune.theorem1: expected a mapping of "
@@ -344,9 +370,25 @@ def per_world_loss(log, loss_cfg: Mapping) -> tuple[jax.Array, dict]:
     def w(name):
         return float(lc[name]["weight"])
 
+    def find(key):
+        if key in info:
+            return info[key]
+        return next((v[key] for v in info.values() if isinstance(v, Mapping) and key in v),
+                    None)
+
     if w("position") and "object_position_error" in info:
         e = info["object_position_error"]
+        axes = lc["position"].get("axes")
+        if axes is not None:
+            e = e[..., np.asarray(axes, int)]
         terms["position"] = jnp.mean(jnp.sum(e * e, axis=-1)) / lc["position"]["scale"] ** 2
+    slip = find("object_slip") if w("slip") else None
+    if slip is not None:
+        terms["slip"] = jnp.mean(jnp.sum(slip * slip, axis=-1)) / lc["slip"]["scale"] ** 2
+    slip_a = find("object_slip_angle") if w("slip_orientation") else None
+    if slip_a is not None:
+        terms["slip_orientation"] = jnp.mean(slip_a * slip_a) / lc["slip_orientation"][
+            "scale"] ** 2
     if w("orientation") and "object_orientation_error" in info:
         e = info["object_orientation_error"]
         terms["orientation"] = jnp.mean(e * e) / lc["orientation"]["scale"] ** 2
