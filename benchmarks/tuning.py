@@ -6,6 +6,9 @@ three optimisers minimise the same loss from the same start on the same device:
 * **gradient** -- adam with clipping through the batched MJX rollout
   (:func:`armhand_jax.tune.run`, ``jax.value_and_grad``), with the config's ``tune.backtrack``
   (a rejected step is an evaluation like any other and counts its rollouts);
+* **lbfgs** (``--methods``) -- optax's L-BFGS with a zoom line search on the loss of one fixed
+  noise key (a line search needs a deterministic loss); each line-search step is a batch
+  value-and-gradient and counts its rollouts;
 * **cma_es** and **random_search** -- evosax (:func:`armhand_jax.tune.baselines.optimize`), a
   population of candidates per generation, each a batched rollout of the same worlds.
 
@@ -119,6 +122,63 @@ def _gradient_record(h, W, s, wall, best_iteration, heldout, params) -> dict:
         "best_iteration": best_iteration, "heldout_loss": heldout, "params": params}
 
 
+def _lbfgs(loss_fn, start, seed, iterations, W, held, memory=10, linesearch_steps=15):
+    """Deterministic quasi-Newton tuning: optax's L-BFGS with its zoom line search (strong
+    Wolfe conditions) on the loss of one fixed key, ``fold_in(PRNGKey(seed), 0)`` (the loss
+    must be a deterministic function for a line search: common random numbers, as
+    ``tune.resample: false``). Every line-search step is a value-and-gradient evaluation of
+    the batch (``W`` world-rollouts); the first is the start's. Returns the method's record."""
+    import jax
+    import optax
+    from jax.flatten_util import ravel_pytree
+
+    from armhand_jax.tune.task import params_to_json
+
+    x0, unravel = ravel_pytree(start)
+    key = jax.random.fold_in(jax.random.PRNGKey(seed), 0)
+
+    def f(x):
+        return loss_fn(unravel(x), key)[0]
+
+    opt = optax.lbfgs(memory_size=memory,
+                      linesearch=optax.scale_by_zoom_linesearch(linesearch_steps))
+    vag = jax.jit(jax.value_and_grad(f))
+
+    @jax.jit
+    def step(x, state, value, grad):
+        u, state = opt.update(grad, state, x, value=value, grad=grad, value_fn=f)
+        x = optax.apply_updates(x, u)
+        return (x, state, optax.tree_utils.tree_get(state, "value"),
+                optax.tree_utils.tree_get(state, "grad"),
+                optax.tree_utils.tree_get(state, "num_linesearch_steps"))
+
+    t0 = time.perf_counter()
+    value, grad = vag(x0)
+    value = float(value)
+    walls, losses, evals, xs = [time.perf_counter() - t0], [value], [W], [x0]
+    state, x = opt.init(x0), x0
+    for _ in range(iterations):
+        t0 = time.perf_counter()
+        x, state, v, grad, n = step(x, state, jax.numpy.asarray(value), grad)
+        value = float(v)
+        walls.append(time.perf_counter() - t0)
+        losses.append(value)
+        evals.append(evals[-1] + W * max(int(n), 1))
+        xs.append(x)
+        print(f"lbfgs {len(losses) - 1}: loss {value:.6g}, line-search steps {int(n)}",
+              flush=True)
+        if not np.isfinite(value):
+            break
+    i_best = int(np.nanargmin(losses))
+    best = unravel(xs[i_best])
+    return {"losses": losses, "evaluations": evals, "wall_s": list(np.cumsum(walls)),
+            "total_wall_s": float(np.sum(walls)), "first_step_s (compile)": walls[0],
+            "step_s_median": float(np.median(walls[2:])) if len(walls) > 2 else None,
+            "second_step_s (compile)": walls[1] if len(walls) > 1 else None,
+            "memory": memory, "linesearch_steps": linesearch_steps, "best_iteration": i_best,
+            "heldout_loss": float(held(best)), "params": params_to_json(best)}
+
+
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("config")
@@ -130,7 +190,9 @@ def main(argv=None) -> dict:
     ap.add_argument("--population", type=int, default=16)
     ap.add_argument("--sigma0", type=float, default=0.3)
     ap.add_argument("--methods", nargs="+", default=["gradient", "cma_es", "random_search"],
-                    choices=["gradient", "cma_es", "random_search"])
+                    choices=["gradient", "lbfgs", "cma_es", "random_search"],
+                    help="lbfgs: optax's L-BFGS with a zoom line search on the loss of one "
+                         "fixed key, every line-search step counted as a batch of rollouts")
     ap.add_argument("--gradient-from", default=None, metavar="DIR",
                     help="take the gradient method from an `armhand tune` run in DIR (its "
                          "tune.json history and params.json) instead of running it here; the "
@@ -199,6 +261,9 @@ def main(argv=None) -> dict:
         best = r.params_best if r.params_best is not None else r.params
         res["methods"]["gradient"] = _gradient_record(
             r.history, W, s, wall, r.best_iteration, float(held(best)), params_to_json(best))
+        save()
+    if "lbfgs" in a.methods and "lbfgs" not in res["methods"]:
+        res["methods"]["lbfgs"] = _lbfgs(loss_fn, task.start, seed, iters, W, held)
         save()
     for m in ("cma_es", "random_search"):
         if m not in a.methods or m in res["methods"]:

@@ -66,3 +66,23 @@ def test_reuse_refuses_another_problem_or_machine(tuning, tmp_path, change, key)
     p.write_text(json.dumps(_res()))
     with pytest.raises(ConfigError, match=key):
         tuning._reused_methods(str(p), _res(methods={}, **change), ["gradient"])
+
+
+def test_lbfgs_method_minimises_a_quadratic_and_counts_line_search_steps(tuning):
+    import jax.numpy as jnp
+    import numpy as np
+
+    A = jnp.diag(jnp.asarray([1.0, 10.0, 100.0]))
+
+    def loss_fn(p, key):
+        e = p["a"] - jnp.asarray([1.0, -2.0, 0.5])
+        return e @ A @ e + 0.0 * key[0], {}
+
+    start = {"a": jnp.zeros(3)}
+    rec = tuning._lbfgs(loss_fn, start, 0, 20, 4, lambda p: loss_fn(p, jnp.zeros(2))[0])
+    assert rec["losses"][0] == float(loss_fn(start, jnp.zeros(2))[0])  # 104.25 at the start
+    assert min(rec["losses"]) < 1e-6
+    np.testing.assert_allclose(rec["params"]["a"], [1.0, -2.0, 0.5], atol=1e-3)
+    ev = np.asarray(rec["evaluations"])
+    assert ev[0] == 4 and np.all(np.diff(ev) >= 4) and np.all(np.diff(ev) % 4 == 0)
+    assert rec["heldout_loss"] < 1e-6
