@@ -105,6 +105,15 @@ tune:                   # armhand tune / armhand validate (armhand_jax.tune): wh
     actuator_effort: {weight: 1.0e-3, scale: 10.0}  # mean |ctrl|^2 / (10 N m)^2 of the WAM's
                                                 # motors (gear 1); ~4.5 at rest, mostly the
                                                 # holding torques: a light regulariser
+    # Grasp firmness apart from where the wrist goes: the measured object pose in the measured
+    # wrist frame against its pose there at init. Off here. With the push in the window the
+    # position and orientation terms above count the wrist's compliance as error and tuning
+    # stiffens the wrist; a loss that lets it comply counts position along y only (the axis
+    # the filter does not see) and the slip instead: --set tune.loss.position.axes=[1]
+    # --set tune.loss.orientation.weight=0 --set tune.loss.slip.weight=1 --set
+    # tune.loss.slip_orientation.weight=1 (benchmarks/RESULTS.md, chapter 5 sections).
+    slip: {weight: 0.0, scale: 1.0e-3}           # m
+    slip_orientation: {weight: 0.0, scale: 5.0e-3}  # rad
   # No constraint margins: the chapter 5 controller reports none (no friction-cone or joint-
   # limit margins; tune.theorem1 is the chapter 3 law's). A finger losing contact shows as an
   # internal-force error of its whole set point.
