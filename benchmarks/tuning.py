@@ -152,14 +152,21 @@ def _lbfgs(loss_fn, start, seed, iterations, W, held, memory=10, linesearch_step
                 optax.tree_utils.tree_get(state, "grad"),
                 optax.tree_utils.tree_get(state, "num_linesearch_steps"))
 
+    def strong(tree):
+        # no weak types in the step's arguments: the state of opt.init holds weakly typed
+        # scalars where the state of an update holds strong ones, and the mismatch would
+        # compile the (rollout-gradient-sized) step a second time
+        return jax.tree_util.tree_map(lambda a: jax.numpy.array(a, dtype=jax.numpy.result_type(a)),
+                                      tree)
+
     t0 = time.perf_counter()
-    value, grad = vag(x0)
-    value = float(value)
+    v, grad = vag(x0)
+    value = float(v)
     walls, losses, evals, xs = [time.perf_counter() - t0], [value], [W], [x0]
     state, x = opt.init(x0), x0
     for _ in range(iterations):
         t0 = time.perf_counter()
-        x, state, v, grad, n = step(x, state, jax.numpy.asarray(value), grad)
+        x, state, v, grad, n = step(*strong((x, state, v, grad)))
         value = float(v)
         walls.append(time.perf_counter() - t0)
         losses.append(value)

@@ -86,3 +86,22 @@ def test_lbfgs_method_minimises_a_quadratic_and_counts_line_search_steps(tuning)
     ev = np.asarray(rec["evaluations"])
     assert ev[0] == 4 and np.all(np.diff(ev) >= 4) and np.all(np.diff(ev) % 4 == 0)
     assert rec["heldout_loss"] < 1e-6
+
+
+def test_lbfgs_method_compiles_its_step_once(tuning):
+    # the state of opt.init holds weak types that an update's state does not: without care the
+    # second iteration compiles the step (a rollout gradient's size in a real problem) again
+    import jax.numpy as jnp
+
+    def traces(iterations):
+        n = [0]
+
+        def loss_fn(p, key):
+            n[0] += 1
+            return jnp.sum((p["a"] - 1.0) ** 2 * jnp.arange(1.0, 4.0)), {}
+
+        tuning._lbfgs(loss_fn, {"a": jnp.zeros(3)}, 0, iterations, 1,
+                      lambda p: loss_fn(p, None)[0])
+        return n[0]
+
+    assert traces(5) == traces(1)
