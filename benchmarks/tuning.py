@@ -253,12 +253,11 @@ def main(argv=None) -> dict:
         res["methods"].update(_reused_methods(a.reuse, res, a.methods))
         save()
 
-    if "gradient" in res["methods"]:
-        pass
-    elif "gradient" in a.methods and a.gradient_from:
+    todo = [m for m in a.methods if m not in res["methods"]]  # not taken from --reuse
+    if "gradient" in todo and a.gradient_from:
         res["methods"]["gradient"] = _gradient_from_run(a.gradient_from, task, s, W, held)
         save()
-    elif "gradient" in a.methods:
+    elif "gradient" in todo:
         t0 = time.perf_counter()
         r = run(loss_fn, task.start, spec, iterations=iters, seed=seed,
                 optimizer=default_optimizer(float(s["learning_rate"]), float(s["clip"])),
@@ -269,11 +268,11 @@ def main(argv=None) -> dict:
         res["methods"]["gradient"] = _gradient_record(
             r.history, W, s, wall, r.best_iteration, float(held(best)), params_to_json(best))
         save()
-    if "lbfgs" in a.methods and "lbfgs" not in res["methods"]:
+    if "lbfgs" in todo:
         res["methods"]["lbfgs"] = _lbfgs(loss_fn, task.start, seed, iters, W, held)
         save()
     for m in ("cma_es", "random_search"):
-        if m not in a.methods or m in res["methods"]:
+        if m not in todo:
             continue
         t0 = time.perf_counter()
         b = optimize(loss_fn, task.start, spec, method=m, generations=gens,
