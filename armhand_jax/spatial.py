@@ -111,6 +111,12 @@ def quat_error(q_d: Array, q: Array) -> Array:
     return jnp.where(e[0] < 0, -1.0, 1.0) * e[1:]
 
 
+def quat_angle(q: Array) -> Array:
+    """Rotation angle () in [0, pi] of a unit quaternion q (4,) [w, x, y, z], either sign of q:
+    2 atan2(|v|, |w|), gradient-safe at the identity (the angle of the pose errors (5.9))."""
+    return 2.0 * jnp.arctan2(safe_norm(q[1:]), jnp.abs(q[0]))
+
+
 def rot_error(R_d: Array, R: Array) -> Array:
     """Orientation error (3,) between rotation matrices, as :func:`quat_error`."""
     return quat_error(mat_to_quat(R_d), mat_to_quat(R))

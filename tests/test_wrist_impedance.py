@@ -13,7 +13,7 @@ import scipy.integrate
 
 from armhand_jax.control import wrist_impedance as wi
 from armhand_jax.errors import InputError
-from armhand_jax.spatial import axis_angle_to_quat, mat_to_quat, quat_to_mat, skew
+from armhand_jax.spatial import axis_angle_to_quat, mat_to_quat, quat_angle, quat_to_mat, skew
 
 GAINS = wi.ImpedanceGains(
     M_d=jnp.array([2.0, 3.0, 1.5, 0.05, 0.06, 0.04]),
@@ -529,3 +529,12 @@ def test_wam_grasp_is_held_at_the_set_points_through_the_world_motors():
     # the distal joints follow their proximal ones at the world's ratio (underactuation)
     q = d.qpos[system.qpos_adr]
     np.testing.assert_allclose(q[[8, 10, 12]], q[[7, 9, 11]] / 3.0, atol=2e-3)
+
+
+def test_quat_angle_is_the_rotation_angle_for_either_sign_and_finite_in_gradient_at_identity():
+    w = jnp.asarray([0.3, -0.4, 1.2])  # |w| = 1.3 rad
+    q = axis_angle_to_quat(w)
+    np.testing.assert_allclose(float(quat_angle(q)), 1.3, rtol=1e-6)
+    np.testing.assert_allclose(float(quat_angle(-q)), 1.3, rtol=1e-6)
+    g = jax.grad(lambda a: quat_angle(axis_angle_to_quat(a * w)))(0.0)
+    assert np.isfinite(float(g))

@@ -53,6 +53,7 @@ from armhand_jax.spatial import (
     axis_angle_to_quat,
     block_rotation,
     mat_to_quat,
+    quat_angle,
     quat_conj,
     quat_mul,
     quat_to_mat,
@@ -728,7 +729,7 @@ def wrist_impedance_controller(system, world=None, *, arm=0, arm_period: float =
                 "p_d": target.p, "quat_d": target.quat, "p_r": ref.p, "quat_r": ref.quat,
                 "p_a": p_a, "quat_a": quat_a, "f_cE": f_c, "q_r": out.q_r,
                 "q_e": q_r, "object_slip": (obs.object_pos - p_a) @ R_a - state.r_o,
-                "object_slip_angle": 2.0 * jnp.arctan2(safe_norm(dq_s[1:]), jnp.abs(dq_s[0]))}
+                "object_slip_angle": quat_angle(dq_s)}
         return state._replace(ref=ref, clik=xi, vdot_r=vdot_r), out, info
 
     # --- joint tracking -------------------------------------------------------------------
@@ -747,8 +748,7 @@ def wrist_impedance_controller(system, world=None, *, arm=0, arm_period: float =
         dq = quat_mul(out.quat_od, quat_conj(obs.object_quat))
         track = {"f_nd": held["hand"].f_nd, "p_od": out.p_od, "quat_od": out.quat_od,
                  "object_position_error": out.p_od - obs.object_pos,
-                 "object_orientation_error": 2.0 * jnp.arctan2(safe_norm(dq[1:]),
-                                                               jnp.abs(dq[0]))}
+                 "object_orientation_error": quat_angle(dq)}
         arm_j = jnp.asarray(is_arm, obs.q.dtype)
         e, ed = out.q_r - obs.q, out.qd_r - obs.qd
         jd = dynamics.joint_dynamics(system, obs.q, obs.qd)
