@@ -143,11 +143,12 @@ def main(argv=None) -> dict:
     cfg = load_config(a.config, a.overrides)
     task = build(cfg)
     s = task.settings
-    for k, want in (("config", a.config), ("worlds", int(s["worlds"])),
-                    ("duration_s", float(s["duration"]))):
+    for k, want in (("config", a.config), ("duration_s", float(s["duration"]))):
         if k in res_src and res_src[k] != want:
             raise ConfigError(f"--from {a.src}: {k} is {res_src[k]!r} there and {want!r} "
                               "here; pass the --set overrides of that run")
+    if res_src.get("worlds", int(s["worlds"])) != int(s["worlds"]):  # another sample: allowed
+        print(f"note: {int(s['worlds'])} worlds here, {res_src['worlds']} in {a.src}")
     pa = _endpoint(a.a, res_src, task, a.src)
     pb = _endpoint(a.b, res_src, task, a.src)
     loss_fn = task.loss_fn()
@@ -162,8 +163,8 @@ def main(argv=None) -> dict:
     ends = {a.a: float(losses[alphas == 0.0][0]), a.b: float(losses[alphas == 1.0][0])}
     inner = (alphas >= 0) & (alphas <= 1)
     hi = float(np.max(losses[inner]))
-    res = run_metadata(config=a.config, overrides=a.overrides, source=a.src, a=a.a, b=a.b,
-                       range=[a_lo, a_hi],
+    res = run_metadata(config=a.config, overrides=a.overrides, source=a.src,
+                       source_worlds=res_src.get("worlds"), a=a.a, b=a.b, range=[a_lo, a_hi],
                        worlds=int(s["worlds"]), duration_s=float(s["duration"]),
                        alphas=alphas.tolist(), losses=losses.tolist(),
                        aux={k: v.tolist() for k, v in aux.items()},
