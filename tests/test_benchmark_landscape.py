@@ -1,32 +1,20 @@
 """``benchmarks/landscape.py``: the loss along the segment between two params sets."""
 
-import importlib.util
 import json
-import os
-import sys
 import types
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from bench import load_benchmark
 
 from armhand_jax.errors import ConfigError
-
-_BENCH = os.path.join(os.path.dirname(__file__), os.pardir, "benchmarks")
 
 
 @pytest.fixture(scope="module")
 def landscape():
-    sys.path.insert(0, _BENCH)
-    try:
-        spec = importlib.util.spec_from_file_location("bench_landscape",
-                                                      os.path.join(_BENCH, "landscape.py"))
-        mod = importlib.util.module_from_spec(spec)
-        spec.loader.exec_module(mod)
-    finally:
-        sys.path.remove(_BENCH)
-    return mod
+    return load_benchmark("landscape")
 
 
 def _loss(p, key):

@@ -1,28 +1,16 @@
 """The bookkeeping of ``benchmarks/tuning.py``: who reaches whose best, and ``--reuse``."""
 
-import importlib.util
 import json
-import os
-import sys
 
 import pytest
+from bench import load_benchmark
 
 from armhand_jax.errors import ConfigError
-
-_BENCH = os.path.join(os.path.dirname(__file__), os.pardir, "benchmarks")
 
 
 @pytest.fixture(scope="module")
 def tuning():
-    sys.path.insert(0, _BENCH)
-    try:
-        spec = importlib.util.spec_from_file_location("bench_tuning",
-                                                      os.path.join(_BENCH, "tuning.py"))
-        mod = importlib.util.module_from_spec(spec)
-        spec.loader.exec_module(mod)
-    finally:
-        sys.path.remove(_BENCH)
-    return mod
+    return load_benchmark("tuning")
 
 
 def test_first_reaching_counts_the_best_so_far(tuning):
