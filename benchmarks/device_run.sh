@@ -3,7 +3,7 @@
 # its own time limit, so a slow one leaves the others their share; every script writes its JSON
 # as it goes). Usage: OUT=dir bash benchmarks/device_run.sh [steps...]
 # steps: planar sweep grad_diag ch5 ch5_grad tune_ch4 tune_ch4_x5 tune_ch4_long compare_ch4
-# compare_tuned h100 grad_check (default: planar tune_ch4
+# compare_tuned landscape_ch4 h100 grad_check (default: planar tune_ch4
 # ch5 tune_ch4_x5 compare_ch4, in that order)
 set -u
 OUT=${OUT:-runs/device}
@@ -114,6 +114,19 @@ for s in "${steps[@]}"; do
         "${wc[@]}" --gradient-from "${GRADIENT_FROM:-${TUNE_ROOT:-runs/device}/tune_ch4$wcdir}" \
         --generations ${CMP_GENS:-20} \
         --population 16 --no-progress --json "$OUT/tuning_ch4.json" 2>&1 | quiet | tail -15 ;;
+    landscape_ch4)  # the loss on lines through the one-key comparison's best params
+      # (benchmarks/landscape.py), zoomed on CMA-ES's pit (2026-12-24 on 8 CPU worlds only);
+      # LS_FROM: a benchmarks/tuning.py results file of the 1024-world problem
+      for ab in "start cma_es" "gradient cma_es"; do
+        la=${ab% *}; lb=${ab#* }
+        timeout "${T_LS:-200}" python3 benchmarks/landscape.py configs/ch4_regrasp.yaml \
+          --set tune.worlds=1024 --set tune.duration=0.1 --set tune.start_scale=0.2 \
+          --set tune.learning_rate=0.5 --set tune.resample=false \
+          --from "${LS_FROM:-benchmarks/results/tuning_ch4_rsfalse_h200_2026-12-24.json}" \
+          --a "$la" --b "$lb" --points ${LS_POINTS:-41} --range ${LS_RANGE:-0.9 1.1} \
+          --json "$OUT/landscape_ch4_zoom_${la}_$lb.json" \
+          --plot "$OUT/landscape_ch4_zoom_${la}_$lb.png" 2>&1 | quiet | tail -4
+      done ;;
     h100)  # the planar closed loop at the largest batch, the CPU pool and the iterations sweep
       timeout "${T_H100:-300}" python3 benchmarks/throughput.py --config configs/ch4_regrasp.yaml \
         --batch ${H100_BATCH:-65536} --periods 100 --repeats 2 --iterations 1 2 4 8 --skip grad \
