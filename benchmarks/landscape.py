@@ -6,7 +6,7 @@ monotonically from the worse to the better) or in two separated by a ridge, whic
 descent from the worse one crosses. The params are interpolated in the tuned representation
 (log gains: a geometric interpolation of the gains), ``p(a) = (1 - a) p_A + a p_B``, for ``a``
 from ``-margin`` to ``1 + margin``, and every point is scored with the loss of the comparison:
-the held-out key of ``benchmarks/tuning.py`` (``PRNGKey(seed + 999)``), the same worlds. The
+the held-out key of ``benchmarks/tuning.py`` (its ``heldout_key``), the same worlds. The
 points are one batch (``vmap`` over ``a``), so one compilation scores them all.
 
     python benchmarks/landscape.py configs/ch3_dual_arm_box.yaml --set tune.duration=0.1 \\
@@ -25,6 +25,7 @@ import time
 
 import numpy as np
 from _meta import run_metadata
+from tuning import heldout_key
 
 
 def _endpoint(name, res, task, path):
@@ -132,8 +133,6 @@ def main(argv=None) -> dict:
     if a.points < 2:
         ap.error("--points must be at least 2")
 
-    import jax
-
     from armhand_jax.config import load_config
     from armhand_jax.errors import ConfigError
     from armhand_jax.tune.task import build
@@ -152,7 +151,7 @@ def main(argv=None) -> dict:
     pa = _endpoint(a.a, res_src, task, a.src)
     pb = _endpoint(a.b, res_src, task, a.src)
     loss_fn = task.loss_fn()
-    key = jax.random.PRNGKey(int(s["seed"]) + 999)
+    key = heldout_key(int(s["seed"]))
     # the ends themselves always among the points
     a_lo, a_hi = a.range if a.range else (-a.margin, 1.0 + a.margin)
     alphas = np.union1d(np.round(np.linspace(a_lo, a_hi, a.points), 12), [0.0, 1.0])

@@ -34,6 +34,13 @@ import numpy as np
 from _meta import run_metadata
 
 
+def heldout_key(seed: int):
+    """The one key every method's best params are re-scored on: ``PRNGKey(seed + 999)``."""
+    import jax
+
+    return jax.random.PRNGKey(seed + 999)
+
+
 def _first_reaching(evals, losses, target):
     """Smallest evaluation count (and its index) whose best-so-far loss is <= target."""
     best = np.minimum.accumulate(np.asarray(losses, float))
@@ -232,7 +239,7 @@ def main(argv=None) -> dict:
     spec = {k: "identity" for k in task.start}
     loss_fn = task.loss_fn()
     seed = int(s["seed"])
-    held = jax.jit(lambda p: loss_fn(p, jax.random.PRNGKey(seed + 999))[0])
+    held = jax.jit(lambda p: loss_fn(p, heldout_key(seed))[0])
 
     res = run_metadata(config=a.config, overrides=a.overrides,
                        controller=task.setup.controller.name, tuned=list(task.names),
