@@ -14,10 +14,15 @@ export JAX_COMPILATION_CACHE_DIR=${JAX_CACHE:-/tmp/armhand_jax_cache}
 # TUNE_WORLD_CLIP: tune.world_clip for the tuning steps, over the config's (0.001, one vote per
 # world; null: the plain mean), and a folder of its own (_wc<value>); TUNE_RESAMPLE likewise
 # for tune.resample (false: one noise key for the whole run, also for compare_tuned's
-# CMA-ES and random search; folder _rs<value>)
+# CMA-ES and random search; folder _rs<value>); TUNE_SMOOTHING for tune.smoothing (a
+# schedule such as "{start: 0.3, end: 0.0, schedule: linear}"; folder _sm); CMP_REUSE: a
+# tuning.py results file whose CMA-ES and random search compare_tuned takes instead of
+# running them (benchmarks/tuning.py --reuse)
 wc=(); [ -n "${TUNE_WORLD_CLIP:-}" ] && wc=(--set "tune.world_clip=$TUNE_WORLD_CLIP")
 [ -n "${TUNE_RESAMPLE:-}" ] && wc+=(--set "tune.resample=$TUNE_RESAMPLE")
-wcdir=${TUNE_WORLD_CLIP:+_wc$TUNE_WORLD_CLIP}${TUNE_RESAMPLE:+_rs$TUNE_RESAMPLE}
+[ -n "${TUNE_SMOOTHING:-}" ] && wc+=(--set "tune.smoothing=$TUNE_SMOOTHING")
+wcdir=${TUNE_WORLD_CLIP:+_wc$TUNE_WORLD_CLIP}${TUNE_RESAMPLE:+_rs$TUNE_RESAMPLE}${TUNE_SMOOTHING:+_sm}
+reuse=(); [ -n "${CMP_REUSE:-}" ] && reuse=(--reuse "$CMP_REUSE")
 steps=("$@")
 [ ${#steps[@]} -eq 0 ] && steps=(planar tune_ch4 ch5 tune_ch4_x5 compare_ch4)
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader 2>/dev/null
@@ -112,7 +117,7 @@ for s in "${steps[@]}"; do
         --set tune.worlds=${TUNE_WORLDS:-1024} --set tune.duration=${TUNE_DURATION:-0.1} \
         --set tune.start_scale=0.2 --set tune.learning_rate=${TUNE_LR:-0.5} \
         "${wc[@]}" --gradient-from "${GRADIENT_FROM:-${TUNE_ROOT:-runs/device}/tune_ch4$wcdir}" \
-        --generations ${CMP_GENS:-20} \
+        --generations ${CMP_GENS:-20} "${reuse[@]}" \
         --population 16 --no-progress --json "$OUT/tuning_ch4.json" 2>&1 | quiet | tail -15 ;;
     landscape_ch4)  # the loss on lines through the one-key comparison's best params
       # (benchmarks/landscape.py), zoomed on CMA-ES's pit (2026-12-24 on 8 CPU worlds only);

@@ -14,8 +14,8 @@ three optimisers minimise the same loss from the same start on the same device:
 
 Every optimiser's step ``i`` sees the same noise key (``fold_in(PRNGKey(seed), i)``) and the same
 randomized plant worlds. Cost is counted in **world-rollouts** (one closed-loop rollout of one
-world: a gradient iteration costs ``worlds`` of them, forward and backward; a generation costs
-``population * worlds``) and in wall time. The table reports, for each pair, the rollouts and time
+world: a gradient iteration costs ``worlds`` of them, forward and backward, twice that with
+``tune.smoothing``; a generation costs ``population * worlds``) and in wall time. The table reports, for each pair, the rollouts and time
 each method needs to reach the best loss the other reached, and each method's best params
 re-evaluated on one common held-out key (the per-step losses are noisy estimates).
 
@@ -63,7 +63,7 @@ def _gradient_from_run(run_dir, task, s, W, held) -> dict:
     rs = pj.get("settings", {})
     for k in ("worlds", "duration", "start_scale", "seed", "loss", "params", "learning_rate",
               "clip", "backtrack", "backtrack_tolerance", "backtrack_diverged",
-              "world_clip", "diverged_loss", "resample"):
+              "world_clip", "diverged_loss", "resample", "smoothing"):
         there = rs.get(k, TUNE_DEFAULTS.get(k))  # a key newer than the run: its default
         if k in s and json.dumps(there, sort_keys=True, default=str) != json.dumps(
                 s[k], sort_keys=True, default=str):
@@ -80,13 +80,25 @@ def _gradient_from_run(run_dir, task, s, W, held) -> dict:
                                best)}
 
 
+#: overrides that change the gradient method alone: a gradient-free method of a results file
+#: whose overrides differ from this run's in these only is still reused (``--reuse``)
+GRADIENT_ONLY = ("tune.smoothing",)
+
+
+def _gradient_only(override: str) -> bool:
+    key = override.split("=", 1)[0].strip()
+    return any(key == g or key.startswith(g + ".") for g in GRADIENT_ONLY)
+
+
 def _reused_methods(path, res, methods) -> dict:
     """The records of ``methods`` from an earlier results file of this script (``--reuse``).
 
     Refuses a file of another problem or machine: its config, overrides (as a set), controller,
     tuned params, worlds, duration, start and device kind must be this run's, and its held-out
     loss of the start must equal this run's to a relative 1e-4 (the same problem on the same
-    kind of machine, so that rollouts and wall times compare)."""
+    kind of machine, so that rollouts and wall times compare). Overrides of
+    :data:`GRADIENT_ONLY` keys are left out of the comparison, and then the file's gradient
+    method is not reused."""
     from armhand_jax.errors import ConfigError
 
     with open(path) as f:
@@ -96,9 +108,12 @@ def _reused_methods(path, res, methods) -> dict:
         if old.get(k) != res.get(k):
             raise ConfigError(f"--reuse {path}: {k} is {old.get(k)!r} there and "
                               f"{res.get(k)!r} here")
-    if sorted(old.get("overrides", [])) != sorted(res["overrides"]):
-        raise ConfigError(f"--reuse {path}: its overrides {old.get('overrides')} are not "
-                          f"this run's {res['overrides']}")
+    o_old, o_new = old.get("overrides", []), res["overrides"]
+    if sorted(o for o in o_old if not _gradient_only(o)) != sorted(
+            o for o in o_new if not _gradient_only(o)):
+        raise ConfigError(f"--reuse {path}: its overrides {o_old} are not this run's {o_new}")
+    if sorted(o_old) != sorted(o_new):  # gradient-only settings differ: baselines only
+        methods = [m for m in methods if m != "gradient"]
     lo, ln = float(old["start_heldout_loss"]), float(res["start_heldout_loss"])
     if not np.isclose(lo, ln, rtol=1e-4, atol=0.0):
         raise ConfigError(f"--reuse {path}: the start's held-out loss is {lo} there and {ln} "
@@ -116,9 +131,12 @@ def _gradient_record(h, W, s, wall, best_iteration, heldout, params) -> dict:
     and ``heldout`` are of the best evaluated params, as the baselines report theirs (the last
     update is never evaluated and may have stepped into divergence)."""
     steps = [x["wall_time_s"] for x in h]
+    # a smoothed step is a forward batch at the params and a value-and-gradient batch at the
+    # perturbed ones: both counted
+    per_step = W * (2 if s.get("smoothing") is not None else 1)
     return {
         "losses": [x["loss"] for x in h],
-        "evaluations": [W * (i + 1) for i in range(len(h))],
+        "evaluations": [per_step * (i + 1) for i in range(len(h))],
         "wall_s": list(np.cumsum(steps)), "total_wall_s": wall,
         "first_step_s (compile)": steps[0] if steps else None,
         "step_s_median": float(np.median(steps[1:])) if len(steps) > 1 else None,
@@ -126,6 +144,7 @@ def _gradient_record(h, W, s, wall, best_iteration, heldout, params) -> dict:
         "learning_rate": float(s["learning_rate"]), "backtrack": s["backtrack"],
         "rejected_steps": int(sum(x.get("rejected", 0) for x in h)),
         "step_scales": [x.get("step_scale", 1.0) for x in h],
+        "smoothing": s.get("smoothing"),
         "best_iteration": best_iteration, "heldout_loss": heldout, "params": params}
 
 
@@ -269,7 +288,7 @@ def main(argv=None) -> dict:
         r = run(loss_fn, task.start, spec, iterations=iters, seed=seed,
                 optimizer=default_optimizer(float(s["learning_rate"]), float(s["clip"])),
                 progress=not a.no_progress, resample=bool(s["resample"]),
-                **backtrack_args(s))
+                smoothing=task.smoothing_schedule(), **backtrack_args(s))
         wall = time.perf_counter() - t0
         best = r.params_best if r.params_best is not None else r.params
         res["methods"]["gradient"] = _gradient_record(

@@ -56,6 +56,29 @@ def test_reuse_refuses_another_problem_or_machine(tuning, tmp_path, change, key)
         tuning._reused_methods(str(p), _res(methods={}, **change), ["gradient"])
 
 
+def test_reuse_across_a_gradient_only_override_takes_the_baselines_alone(tuning, tmp_path):
+    p = tmp_path / "old.json"
+    p.write_text(json.dumps(_res()))
+    sm = "tune.smoothing={start: 0.3, end: 0.0, schedule: linear}"
+    here = _res(overrides=["tune.worlds=1", "tune.duration=1.0", sm], methods={})
+    got = tuning._reused_methods(str(p), here, ["gradient", "cma_es"])
+    assert list(got) == ["cma_es"]  # the gradient of the file ran without the smoothing
+    assert tuning._gradient_only(sm) and tuning._gradient_only("tune.smoothing.start=0.1")
+    assert not tuning._gradient_only("tune.smoothing_x=1")
+    # any other difference still refuses
+    with pytest.raises(ConfigError, match="overrides"):
+        tuning._reused_methods(str(p), _res(overrides=["tune.worlds=1", sm], methods={}),
+                               ["cma_es"])
+
+
+def test_a_smoothed_gradient_step_counts_two_batches(tuning):
+    h = [{"loss": 3.0, "wall_time_s": 1.0, "nonfinite_grad_entries": 0}] * 3
+    s = {"learning_rate": 0.5, "backtrack": 0.5}
+    plain = tuning._gradient_record(h, 8, {**s, "smoothing": None}, 3.0, 0, 3.0, {})
+    smooth = tuning._gradient_record(h, 8, {**s, "smoothing": {"start": 0.3}}, 3.0, 0, 3.0, {})
+    assert plain["evaluations"] == [8, 16, 24] and smooth["evaluations"] == [16, 32, 48]
+
+
 def test_lbfgs_method_minimises_a_quadratic_and_counts_line_search_steps(tuning):
     import jax.numpy as jnp
     import numpy as np

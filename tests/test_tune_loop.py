@@ -118,6 +118,35 @@ def test_an_annealed_temperature_reaches_the_loss_and_resumes_with_the_run(tmp_p
     assert [h["temperature"] for h in res.history] == [h["temperature"] for h in full.history]
 
 
+def test_a_smoothing_schedule_reaches_the_loss_with_the_iteration_and_resumes(tmp_path):
+    """With ``smoothing`` the loss gets ``smoothing=(sigma_i, i)`` (traced: one compilation),
+    the history records sigma_i, and a stopped and resumed run ends where an uninterrupted one
+    does."""
+    from armhand_jax.tune.anneal import temperature_schedule
+
+    seen, traces = [], []
+
+    def loss(p, key, smoothing):
+        traces.append(1)
+        sigma, step = smoothing
+        jax.debug.callback(lambda s, i: seen.append((float(s), int(i))), sigma, step)
+        return jnp.sum((p["k"] - 1.0) ** 2) + 0.0 * sigma, {}
+
+    sched = temperature_schedule(0.3, 0.0, 4, "linear", "tune.smoothing")
+    full = run(loss, {"k": jnp.array(3.0)}, {"k": "identity"}, iterations=4, progress=False,
+               smoothing=sched)
+    np.testing.assert_allclose([h["smoothing_sigma"] for h in full.history], [.3, .2, .1, 0.])
+    np.testing.assert_allclose(seen, [(.3, 0), (.2, 1), (.1, 2), (0., 3)], atol=1e-7)
+    assert len(traces) == 1
+    d = str(tmp_path)
+    run(loss, {"k": jnp.array(3.0)}, {"k": "identity"}, iterations=4, progress=False,
+        smoothing=sched, out_dir=d, checkpoint_every=2, stop_after=2)
+    res = run(loss, {"k": jnp.array(3.0)}, {"k": "identity"}, iterations=4, progress=False,
+              smoothing=sched, out_dir=d, checkpoint_every=2, resume=True)
+    assert res.resumed_from == 2
+    np.testing.assert_array_equal(np.asarray(res.params["k"]), np.asarray(full.params["k"]))
+
+
 def test_nonfinite_gradients_are_zeroed_and_nonfinite_losses_make_no_update():
     def loss(p, key):
         # a "diverged world" whose NaN reaches the gradient but is masked out of the loss value

@@ -378,3 +378,68 @@ def test_world_gradient_norms_and_world_clip_stay_finite_where_the_squares_overf
     np.testing.assert_allclose(float(aux["grad_norm_world_median"]), 4e20, rtol=1e-6)
     # one vote per world: each capped at 1e-3 x the median norm (4e17), all of them here
     np.testing.assert_allclose(float(g["a"]), 4e17, rtol=1e-5)
+
+
+def _smoothed_world(sub, x, key, extra):
+    """|a - x| with ``sub`` perturbed as :meth:`TuneTask.loss_fn` does under
+    ``tune.smoothing``; a perturbed a above 5 'diverges'."""
+    from armhand_jax.tune.task import SMOOTHING_TAG, perturb
+
+    T, sigma, step = extra
+    sub = perturb(sub, jax.random.fold_in(jax.random.fold_in(key, SMOOTHING_TAG), step), sigma)
+    a = sub["a"]
+    return jnp.abs(a - x) + 0.0 * T, (a > 5.0, {"x": x})
+
+
+def test_smoothed_gradient_is_that_of_the_gaussian_smoothed_loss_and_the_value_is_exact():
+    from scipy.special import erf
+
+    W = 20000
+    f = world_mean_loss(_smoothed_world, _toy_mapped(jnp.zeros(W)), 1e6, smoothing=True)
+    key = jax.random.PRNGKey(3)
+
+    def at(a, sigma, step=0):
+        extra = (jnp.asarray(0.0), jnp.asarray(sigma), jnp.asarray(step, jnp.uint32))
+        return jax.value_and_grad(f, has_aux=True)({"a": jnp.asarray(a)}, key, extra)
+
+    a, sigma = 0.1, 0.2
+    (v, aux), g = at(a, sigma)
+    np.testing.assert_allclose(float(v), a, rtol=1e-6)  # the loss of the params themselves
+    # d/da E|a + sigma eps| = erf(a / (sigma sqrt 2)) = 0.383, where |a|'s own slope is 1;
+    # Monte Carlo standard error about 0.0065
+    np.testing.assert_allclose(float(g["a"]), erf(a / (sigma * np.sqrt(2))), atol=0.03)
+    assert float(aux["nonfinite_grad_worlds"]) == 0
+    # at the kink: finite and near the smoothed slope 0
+    (_, _), g0 = at(0.0, sigma)
+    assert np.isfinite(float(g0["a"])) and abs(float(g0["a"])) < 0.03
+    # sigma 0: the plain gradient, exactly
+    assert float(at(a, 0.0)[1]["a"]) == 1.0
+    # the step draws new perturbations; the same step the same ones
+    assert float(at(a, sigma, 1)[1]["a"]) != float(g["a"])
+    assert float(at(a, sigma, 0)[1]["a"]) == float(g["a"])
+
+
+def test_a_world_diverged_at_its_perturbed_params_gives_no_gradient():
+    # a = 4.5, sigma = 1: about 31 % of the perturbed a are over 5 ('diverged'), none unperturbed
+    W = 4000
+    f = world_mean_loss(_smoothed_world, _toy_mapped(jnp.zeros(W)), 1e6, smoothing=True)
+    extra = (jnp.asarray(0.0), jnp.asarray(1.0), jnp.asarray(0, jnp.uint32))
+    (v, aux), g = jax.value_and_grad(f, has_aux=True)({"a": jnp.asarray(4.5)}, jax.random.PRNGKey(0),
+                                                      extra)
+    assert float(v) == pytest.approx(4.5) and float(aux["diverged"]) == 0
+    assert 0.25 * W < float(aux["nonfinite_grad_worlds"]) < 0.37 * W
+    assert float(g["a"]) == pytest.approx(1.0)  # the slope of the worlds kept (all a > 0)
+
+
+@pytest.mark.parametrize(
+    "smoothing, match",
+    [({"strat": 0.3}, r"tune.smoothing.strat: unknown key; valid keys: 'start'"),
+     ({"start": -1.0}, r"tune.smoothing.start: expected a number >= 0"),
+     ({"start": 0.3, "end": 0.0, "schedule": "geometric"}, r"tune.smoothing: a geometric"),
+     ({"end": 0.0}, r"tune.smoothing.start: required"),
+     (0.3, r"tune.smoothing: expected \{start, end, schedule\}")],
+)
+def test_malformed_smoothing_sections_name_the_key(smoothing, match):
+    with pytest.raises(ConfigError, match=match):
+        tune_settings({"tune": {"smoothing": smoothing}})
+    assert tune_settings({})["smoothing"] is None

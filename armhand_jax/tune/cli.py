@@ -112,6 +112,7 @@ def _tune(args) -> int:
               optimizer=default_optimizer(float(s["learning_rate"]), float(s["clip"])),
               out_dir=out, checkpoint_every=int(s["checkpoint_every"]), resume=args.resume,
               progress=not args.no_progress, temperature=task.schedule(),
+              smoothing=task.smoothing_schedule(),
               resample=bool(s["resample"]), **backtrack_args(s))
     wall = time.perf_counter() - t0
     with open(os.path.join(out, "params.json")) as f:

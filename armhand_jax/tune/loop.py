@@ -176,6 +176,7 @@ def run(
     backtrack_tolerance: float = 1.0,
     backtrack_diverged: float | None = None,
     resample: bool = True,
+    smoothing: Callable[[int], float] | None = None,
 ) -> TuneResult:
     """Tune ``params0`` for ``iterations`` steps of ``optimizer`` (default adam + clipping).
 
@@ -196,6 +197,10 @@ def run(
         (None: the diverged count is not looked at); needs ``backtrack``.
       resample: a new key every iteration (``fold_in(PRNGKey(seed), i)``); False: iteration
         0's key for all of them (``tune.resample``).
+      smoothing: a schedule ``i -> sigma_i`` (``tune.smoothing``); with one, ``loss_fn`` is
+        also given ``smoothing=(sigma_i, i)`` (traced: one compilation) and returns the loss
+        of the params with the gradient of its Gaussian smoothing
+        (:meth:`armhand_jax.tune.task.TuneTask.loss_fn`); sigma is recorded in the history.
     """
     if iterations < 0:
         raise ConfigError(f"tune.iterations must be >= 0, got {iterations}")
@@ -245,10 +250,10 @@ def run(
         step_scale = float(ck.get("step_scale", 1.0))
         best_diverged = ck.get("best_diverged")
 
-    def objective(raw_p, key, T):
-        if temperature is None:
-            return loss_fn(constrain(raw_p, transform_spec), key)
-        return loss_fn(constrain(raw_p, transform_spec), key, T)
+    def objective(raw_p, key, T, sm):
+        args = () if temperature is None else (T,)
+        kw = {} if smoothing is None else {"smoothing": sm}
+        return loss_fn(constrain(raw_p, transform_spec), key, *args, **kw)
 
     grad_fn = jax.jit(jax.value_and_grad(objective, has_aux=True))
 
@@ -297,7 +302,9 @@ def run(
         t0 = time.perf_counter()
         key = jax.random.fold_in(base, it if resample else 0)
         T = 0.0 if temperature is None else float(temperature(it))
-        (loss, aux), grads = grad_fn(raw, key, jnp.asarray(T))
+        sigma = 0.0 if smoothing is None else float(smoothing(it))
+        sm = (jnp.asarray(sigma), jnp.asarray(it, jnp.uint32))
+        (loss, aux), grads = grad_fn(raw, key, jnp.asarray(T), sm)
         lv = float(loss)
         n_div = float(aux["diverged"]) if "diverged" in aux else None
         more_diverged = (backtrack_diverged is not None and n_div is not None
@@ -324,6 +331,8 @@ def run(
             rec["step_scale"] = step_scale
         if temperature is not None:
             rec["temperature"] = T
+        if smoothing is not None:
+            rec["smoothing_sigma"] = sigma
         peak = peak_memory_bytes()
         if peak is not None:  # the process's device-memory high-water mark so far
             rec["peak_memory_bytes"] = peak

@@ -27,6 +27,9 @@ The ``tune`` section of a config (all keys optional; defaults in :data:`TUNE_DEF
       validate_worlds: 4
       temperature: null       # {start: 1.0, end: 0.01, schedule: geometric}: relaxed switches
                               # annealed over the run (armhand_jax.tune.anneal); validation: hard
+      smoothing: null         # {start: 0.3, end: 0.0, schedule: linear}: Gaussian smoothing of
+                              # the gradient: each world's params perturbed by sigma x N(0, 1)
+                              # in log-gain units (world_mean_loss); the loss stays unperturbed
       loss:                   # per-world loss = sum of weight * term (each term is 1 at its scale)
         position: {weight: 1.0, scale: 1.0e-3}    # mean |p_od - p_o|^2 / scale^2   (m);
                                                   # axes: [1] counts only those world axes
@@ -141,6 +144,7 @@ TUNE_DEFAULTS: dict = {
     "seed": 0,
     "validate_worlds": 4,
     "temperature": None,      # {start, end, schedule}: anneal relaxed switching (tune.anneal)
+    "smoothing": None,        # {start, end, schedule}: sigma of the gradient's perturbation
     "loss": {
         "position": {"weight": 1.0, "scale": 1e-3},
         "orientation": {"weight": 1.0, "scale": 1e-2},
@@ -283,6 +287,10 @@ def tune_settings(cfg) -> dict:
                            or not math.isfinite(wc) or not wc > 0):
         raise ConfigError(f"tune.world_clip: expected a positive number (times the median "
                           f"world's gradient norm) or null, got {wc!r}")
+    if out["smoothing"] is not None:  # checked here, so that a bad section fails at build
+        from armhand_jax.tune.anneal import schedule_from_settings
+
+        schedule_from_settings(out["smoothing"], 1, "tune.smoothing")
     if not isinstance(out["resample"], bool):
         raise ConfigError(f"tune.resample: expected true or false, got {out['resample']!r}")
     pw = out["plan_weight"]
@@ -531,6 +539,13 @@ class TuneTask:
         return schedule_from_settings(self.settings["temperature"],
                                       int(self.settings["iterations"]))
 
+    def smoothing_schedule(self):
+        """The sigma schedule of ``tune.smoothing`` (None: the plain gradient)."""
+        from armhand_jax.tune.anneal import schedule_from_settings
+
+        return schedule_from_settings(self.settings["smoothing"],
+                                      int(self.settings["iterations"]), "tune.smoothing")
+
     def loss_fn(self, mesh=None):
         """``(tuned params dict, key) -> (loss, aux)`` for :func:`armhand_jax.tune.run`;
         ``mesh`` as for :meth:`rollout_fn` (the mean over worlds and its gradient are reduced
@@ -544,29 +559,49 @@ class TuneTask:
         mean, reduced after it) and averaged over the worlds that did not diverge and whose
         own gradient is finite; ``aux["nonfinite_grad_worlds"]`` counts the others, so one
         world with a non-finite gradient costs one world of the batch, not the iteration.
-        Where every world's gradient is finite it is the gradient of the value."""
+        Where every world's gradient is finite it is the gradient of the value.
+
+        With ``tune.smoothing`` set the loss takes a keyword ``smoothing=(sigma, step)``
+        (traced scalars; None: sigma 0, the plain loss and gradient): the value stays the loss
+        of the params, and the gradient becomes that of the Gaussian-smoothed loss
+        E[L(sub + sigma eps)] (:func:`world_mean_loss`), with world w's eps drawn from its
+        noise key folded with ``step``, so that a run with ``tune.resample: false`` still draws
+        new perturbations every iteration."""
         s = self.settings
         n_worlds, seed = int(s["worlds"]), int(s["seed"])
         relaxed = s["temperature"] is not None
+        smoothed = s["smoothing"] is not None
         if relaxed:
             from armhand_jax.planner.relax import with_temperature
 
             with_temperature(self.params_full, 0.0)  # refuses params without relaxable logic
         one = self._one_world()
 
-        def world(sub, model, key, T):
+        def world(sub, model, key, extra):
+            if smoothed:  # extra = (T, sigma, step): sub perturbed in log-gain units
+                T, sigma, step = extra
+                sub = perturb(sub, jax.random.fold_in(jax.random.fold_in(key, SMOOTHING_TAG),
+                                                      step), sigma)
+            else:
+                T = extra
             params = self.full_params(sub, T if relaxed else None)
             loss, diverged, terms, _ = one(params, model, key)
             return loss, (diverged, terms)
 
         mean_loss = world_mean_loss(
             world, lambda f: self._mapped(f, n_worlds, seed, mesh, lambda run: run),
-            s["diverged_loss"], s["world_clip"])
+            s["diverged_loss"], s["world_clip"], smoothing=smoothed)
 
         pen = self.penalty
+        ftype = jnp.result_type(float)
 
-        def loss(sub, key, temperature=None):
-            T = jnp.asarray(0.0 if temperature is None else temperature, jnp.result_type(float))
+        def loss(sub, key, temperature=None, smoothing=None):
+            T = jnp.asarray(0.0 if temperature is None else temperature, ftype)
+            if smoothed:
+                sigma, step = (0.0, 0) if smoothing is None else smoothing
+                T = (T, jnp.asarray(sigma, ftype), jnp.asarray(step, jnp.uint32))
+            elif smoothing is not None:
+                raise ConfigError("a smoothing argument needs tune.smoothing in the config")
             value, aux = mean_loss(sub, key, T)
             if pen is not None:  # a function of the gains alone, added outside the worlds
                 p = pen(self.full_params(sub, plan=False).gains).astype(value.dtype)
@@ -579,12 +614,37 @@ class TuneTask:
         return loss
 
 
-def world_mean_loss(world, mapped, diverged_loss=None, world_clip=None):
+#: folded into a world's noise key for its smoothing perturbation (``tune.smoothing``)
+SMOOTHING_TAG = 0x5300
+
+
+def perturb(sub: Mapping, key: jax.Array, sigma) -> dict:
+    """``sub`` (the tuned log-gains) plus ``sigma`` times standard normal draws of ``key``, one
+    per entry of each leaf; at ``sigma = 0`` exactly ``sub``."""
+    names = sorted(sub)
+    keys = jax.random.split(key, len(names))
+    out = {}
+    for k, n in zip(keys, names, strict=True):
+        v = jnp.asarray(sub[n])
+        out[n] = v + jnp.asarray(sigma, v.dtype) * jax.random.normal(k, v.shape, v.dtype)
+    return out
+
+
+def world_mean_loss(world, mapped, diverged_loss=None, world_clip=None, smoothing=False):
     """The batch loss of :meth:`TuneTask.loss_fn` with its per-world gradient.
 
     Args:
       world: ``(sub, model, key, T) -> (loss, (diverged, terms))`` for one world.
       mapped: ``f -> run(sub, key, T)``, ``f`` mapped over the worlds (outputs batched).
+      smoothing: ``T`` is ``(T, sigma, step)`` and ``world`` perturbs ``sub`` by sigma (its
+        own draw per world). The value (and its aux) is then evaluated at sigma = 0, the
+        params themselves, and the gradient is the mean of the per-world gradients at the
+        perturbed params: the reparametrized estimate of the gradient of the Gaussian-smoothed
+        loss E[L(sub + sigma eps)], which sees a jump or a narrow pit of L within about sigma
+        of sub where the gradient of L itself does not (the case of issue 8's landscapes). A
+        world that diverges at its perturbed params gives no gradient, like one whose gradient
+        is not finite (both counted in ``nonfinite_grad_worlds``). Under differentiation this
+        costs a forward batch as well as the value-and-gradient batch.
       diverged_loss: the constant loss a diverged world counts with (``tune.diverged_loss``);
         None: diverged worlds are left out of the mean.
       world_clip: ``tune.world_clip``; None: the plain mean of the per-world gradients. A
@@ -642,8 +702,14 @@ def world_mean_loss(world, mapped, diverged_loss=None, world_clip=None):
         return summary(losses, diverged, terms, jnp.zeros_like(diverged))
 
     def fwd(sub, key, T):
-        (losses, (diverged, terms)), g = with_grad(sub, key, T)
-        bad = jnp.zeros_like(diverged)
+        if smoothing:  # the value at the params; the gradient at the perturbed ones
+            T0, sigma, step = T
+            losses, (diverged, terms) = forward(sub, key, (T0, jnp.zeros_like(sigma), step))
+            (_, (diverged_p, _)), g = with_grad(sub, key, T)
+        else:
+            (losses, (diverged, terms)), g = with_grad(sub, key, T)
+            diverged_p = jnp.zeros_like(diverged)
+        bad = diverged_p & ~diverged  # smoothing: diverged where perturbed, running unperturbed
         for leaf in jax.tree.leaves(g):
             bad = bad | ~jnp.all(jnp.isfinite(leaf.reshape(leaf.shape[0], -1)), axis=1)
         norms = tree_norm(jax.tree.map(
