@@ -424,8 +424,8 @@ def test_a_world_diverged_at_its_perturbed_params_gives_no_gradient():
     W = 4000
     f = world_mean_loss(_smoothed_world, _toy_mapped(jnp.zeros(W)), 1e6, smoothing=True)
     extra = (jnp.asarray(0.0), jnp.asarray(1.0), jnp.asarray(0, jnp.uint32))
-    (v, aux), g = jax.value_and_grad(f, has_aux=True)({"a": jnp.asarray(4.5)}, jax.random.PRNGKey(0),
-                                                      extra)
+    (v, aux), g = jax.value_and_grad(f, has_aux=True)({"a": jnp.asarray(4.5)},
+                                                      jax.random.PRNGKey(0), extra)
     assert float(v) == pytest.approx(4.5) and float(aux["diverged"]) == 0
     assert 0.25 * W < float(aux["nonfinite_grad_worlds"]) < 0.37 * W
     assert float(g["a"]) == pytest.approx(1.0)  # the slope of the worlds kept (all a > 0)
