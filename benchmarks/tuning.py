@@ -16,9 +16,9 @@ Every optimiser's step ``i`` sees the same noise key (``fold_in(PRNGKey(seed), i
 randomized plant worlds. Cost is counted in **world-rollouts** (one closed-loop rollout of one
 world: a gradient iteration costs ``worlds`` of them, forward and backward, twice that with
 ``tune.smoothing``; a generation costs ``population * worlds``) and in wall time. The table
-reports, for each pair, the rollouts and time
-each method needs to reach the best loss the other reached, and each method's best params
-re-evaluated on one common held-out key (the per-step losses are noisy estimates).
+reports, for each pair, the rollouts and time each method needs to reach the best loss the other
+reached, and each method's best params re-evaluated on one common held-out key (the per-step
+losses are noisy estimates).
 
     python benchmarks/tuning.py configs/ch4_regrasp.yaml --set tune.worlds=4 --iterations 5 \
         --generations 3 --population 4 --json /tmp/tuning.json          # CPU smoke run
