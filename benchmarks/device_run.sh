@@ -17,7 +17,7 @@ export JAX_COMPILATION_CACHE_DIR=${JAX_CACHE:-/tmp/armhand_jax_cache}
 # CMA-ES and random search; folder _rs<value>); TUNE_SMOOTHING for tune.smoothing (a
 # schedule such as "{start: 0.3, end: 0.0, schedule: linear}"; folder _sm); CMP_REUSE: a
 # tuning.py results file whose CMA-ES and random search compare_tuned takes instead of
-# running them (benchmarks/tuning.py --reuse)
+# running them (benchmarks/tuning.py --reuse); CMP_METHODS: compare_tuned's --methods
 wc=(); [ -n "${TUNE_WORLD_CLIP:-}" ] && wc=(--set "tune.world_clip=$TUNE_WORLD_CLIP")
 [ -n "${TUNE_RESAMPLE:-}" ] && wc+=(--set "tune.resample=$TUNE_RESAMPLE")
 [ -n "${TUNE_SMOOTHING:-}" ] && wc+=(--set "tune.smoothing=$TUNE_SMOOTHING")
@@ -117,7 +117,7 @@ for s in "${steps[@]}"; do
         --set tune.worlds=${TUNE_WORLDS:-1024} --set tune.duration=${TUNE_DURATION:-0.1} \
         --set tune.start_scale=0.2 --set tune.learning_rate=${TUNE_LR:-0.5} \
         "${wc[@]}" --gradient-from "${GRADIENT_FROM:-${TUNE_ROOT:-runs/device}/tune_ch4$wcdir}" \
-        --generations ${CMP_GENS:-20} "${reuse[@]}" \
+        --generations ${CMP_GENS:-20} "${reuse[@]}" --methods ${CMP_METHODS:-gradient cma_es random_search} \
         --population 16 --no-progress --json "$OUT/tuning_ch4.json" 2>&1 | quiet | tail -15 ;;
     landscape_ch4)  # the loss on lines through the one-key comparison's best params
       # (benchmarks/landscape.py), zoomed on CMA-ES's pit (2026-12-24 on 8 CPU worlds only);
