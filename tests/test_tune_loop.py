@@ -90,6 +90,19 @@ def test_resample_false_scores_every_iteration_on_iteration_zeros_key():
     assert l_fixed[0] == pytest.approx(l_fresh[0], rel=1e-6)
 
 
+def _stopped_and_resumed(loss, tmp_path, iterations, stop, full, **kw):
+    """The run of ``loss`` from k = 3 stopped after ``stop`` iterations and resumed: checked to
+    resume there and to end at ``full``'s params (the uninterrupted run)."""
+    d = str(tmp_path)
+    run(loss, {"k": jnp.array(3.0)}, {"k": "identity"}, iterations=iterations, progress=False,
+        out_dir=d, checkpoint_every=2, stop_after=stop, **kw)
+    res = run(loss, {"k": jnp.array(3.0)}, {"k": "identity"}, iterations=iterations,
+              progress=False, out_dir=d, checkpoint_every=2, resume=True, **kw)
+    assert res.resumed_from == stop
+    np.testing.assert_array_equal(np.asarray(res.params["k"]), np.asarray(full.params["k"]))
+    return res
+
+
 def test_an_annealed_temperature_reaches_the_loss_and_resumes_with_the_run(tmp_path):
     """With a schedule the loss gets T_i as a third argument (one compilation for all i), the
     history records it, and a run stopped and resumed sees the same temperatures and ends at
@@ -108,13 +121,7 @@ def test_an_annealed_temperature_reaches_the_loss_and_resumes_with_the_run(tmp_p
                temperature=sched)
     np.testing.assert_allclose([h["temperature"] for h in full.history], np.geomspace(1, .01, 6))
     np.testing.assert_allclose(seen, np.geomspace(1.0, 0.01, 6))
-    d = str(tmp_path)
-    run(loss, {"k": jnp.array(3.0)}, {"k": "identity"}, iterations=6, progress=False,
-        temperature=sched, out_dir=d, checkpoint_every=2, stop_after=4)
-    res = run(loss, {"k": jnp.array(3.0)}, {"k": "identity"}, iterations=6, progress=False,
-              temperature=sched, out_dir=d, checkpoint_every=2, resume=True)
-    assert res.resumed_from == 4
-    np.testing.assert_array_equal(np.asarray(res.params["k"]), np.asarray(full.params["k"]))
+    res = _stopped_and_resumed(loss, tmp_path, 6, 4, full, temperature=sched)
     assert [h["temperature"] for h in res.history] == [h["temperature"] for h in full.history]
 
 
@@ -138,13 +145,9 @@ def test_a_smoothing_schedule_reaches_the_loss_with_the_iteration_and_resumes(tm
     np.testing.assert_allclose([h["smoothing_sigma"] for h in full.history], [.3, .2, .1, 0.])
     np.testing.assert_allclose(seen, [(.3, 0), (.2, 1), (.1, 2), (0., 3)], atol=1e-7)
     assert len(traces) == 1
-    d = str(tmp_path)
-    run(loss, {"k": jnp.array(3.0)}, {"k": "identity"}, iterations=4, progress=False,
-        smoothing=sched, out_dir=d, checkpoint_every=2, stop_after=2)
-    res = run(loss, {"k": jnp.array(3.0)}, {"k": "identity"}, iterations=4, progress=False,
-              smoothing=sched, out_dir=d, checkpoint_every=2, resume=True)
-    assert res.resumed_from == 2
-    np.testing.assert_array_equal(np.asarray(res.params["k"]), np.asarray(full.params["k"]))
+    res = _stopped_and_resumed(loss, tmp_path, 4, 2, full, smoothing=sched)
+    assert [h["smoothing_sigma"] for h in res.history] == [h["smoothing_sigma"]
+                                                          for h in full.history]
 
 
 def test_nonfinite_gradients_are_zeroed_and_nonfinite_losses_make_no_update():
