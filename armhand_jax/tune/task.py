@@ -640,8 +640,10 @@ def world_mean_loss(world, mapped, diverged_loss=None, world_clip=None, smoothin
         own draw per world). The value (and its aux) is then evaluated at sigma = 0, the
         params themselves, and the gradient is the mean of the per-world gradients at the
         perturbed params: the reparametrized estimate of the gradient of the Gaussian-smoothed
-        loss E[L(sub + sigma eps)], which sees a jump or a narrow pit of L within about sigma
-        of sub where the gradient of L itself does not (the case of issue 8's landscapes). A
+        loss E[L(sub + sigma eps)], which sees a steep rise or a narrow pit of L within about
+        sigma of sub where the gradient of L at sub does not (issue 8's landscapes). A true
+        jump has no pathwise gradient and stays unseen; MJX's soft contacts make most jumps
+        steep slopes, seen with a variance that falls with the number of worlds. A
         world that diverges at its perturbed params gives no gradient, like one whose gradient
         is not finite (both counted in ``nonfinite_grad_worlds``). Under differentiation this
         costs a forward batch as well as the value-and-gradient batch.
