@@ -289,7 +289,7 @@ def main(argv=None) -> dict:
         r = run(loss_fn, task.start, spec, iterations=iters, seed=seed,
                 optimizer=default_optimizer(float(s["learning_rate"]), float(s["clip"])),
                 progress=not a.no_progress, resample=bool(s["resample"]),
-                smoothing=task.smoothing_schedule(), **backtrack_args(s))
+                smoothing=task.smoothing_schedule(iters), **backtrack_args(s))
         wall = time.perf_counter() - t0
         best = r.params_best if r.params_best is not None else r.params
         res["methods"]["gradient"] = _gradient_record(

@@ -539,12 +539,13 @@ class TuneTask:
         return schedule_from_settings(self.settings["temperature"],
                                       int(self.settings["iterations"]))
 
-    def smoothing_schedule(self):
-        """The sigma schedule of ``tune.smoothing`` (None: the plain gradient)."""
+    def smoothing_schedule(self, iterations: int | None = None):
+        """The sigma schedule of ``tune.smoothing`` over ``iterations`` (default
+        ``tune.iterations``; None: the plain gradient)."""
         from armhand_jax.tune.anneal import schedule_from_settings
 
-        return schedule_from_settings(self.settings["smoothing"],
-                                      int(self.settings["iterations"]), "tune.smoothing")
+        n = int(self.settings["iterations"] if iterations is None else iterations)
+        return schedule_from_settings(self.settings["smoothing"], n, "tune.smoothing")
 
     def loss_fn(self, mesh=None):
         """``(tuned params dict, key) -> (loss, aux)`` for :func:`armhand_jax.tune.run`;
