@@ -383,10 +383,10 @@ def test_world_gradient_norms_and_world_clip_stay_finite_where_the_squares_overf
 def _smoothed_world(sub, x, key, extra):
     """|a - x| with ``sub`` perturbed as :meth:`TuneTask.loss_fn` does under
     ``tune.smoothing``; a perturbed a above 5 'diverges'."""
-    from armhand_jax.tune.task import SMOOTHING_TAG, perturb
+    from armhand_jax.tune.task import perturb
 
     T, sigma, step = extra
-    sub = perturb(sub, jax.random.fold_in(jax.random.fold_in(key, SMOOTHING_TAG), step), sigma)
+    sub = perturb(sub, key, sigma, step)
     a = sub["a"]
     return jnp.abs(a - x) + 0.0 * T, (a > 5.0, {"x": x})
 

@@ -581,8 +581,7 @@ class TuneTask:
         def world(sub, model, key, extra):
             if smoothed:  # extra = (T, sigma, step): sub perturbed in log-gain units
                 T, sigma, step = extra
-                sub = perturb(sub, jax.random.fold_in(jax.random.fold_in(key, SMOOTHING_TAG),
-                                                      step), sigma)
+                sub = perturb(sub, key, sigma, step)
             else:
                 T = extra
             params = self.full_params(sub, T if relaxed else None)
@@ -619,10 +618,12 @@ class TuneTask:
 SMOOTHING_TAG = 0x5300
 
 
-def perturb(sub: Mapping, key: jax.Array, sigma) -> dict:
-    """``sub`` (the tuned log-gains) plus ``sigma`` times standard normal draws of ``key``, one
-    per entry of each leaf; at ``sigma = 0`` exactly ``sub``."""
+def perturb(sub: Mapping, key: jax.Array, sigma, step) -> dict:
+    """``sub`` (the tuned log-gains) plus ``sigma`` times standard normal draws, one per entry
+    of each leaf, drawn from a world's noise ``key`` folded with :data:`SMOOTHING_TAG` and the
+    iteration ``step``; at ``sigma = 0`` exactly ``sub``."""
     names = sorted(sub)
+    key = jax.random.fold_in(jax.random.fold_in(key, SMOOTHING_TAG), step)
     keys = jax.random.split(key, len(names))
     out = {}
     for k, n in zip(keys, names, strict=True):
