@@ -15,13 +15,16 @@ export JAX_COMPILATION_CACHE_DIR=${JAX_CACHE:-/tmp/armhand_jax_cache}
 # world; null: the plain mean), and a folder of its own (_wc<value>); TUNE_RESAMPLE likewise
 # for tune.resample (false: one noise key for the whole run, also for compare_tuned's
 # CMA-ES and random search; folder _rs<value>); TUNE_SMOOTHING for tune.smoothing (a
-# schedule such as "{start: 0.3, end: 0.0, schedule: linear}"; folder _sm); CMP_REUSE: a
+# schedule such as "{start: 0.3, end: 0.0, schedule: linear}"; folder _sm); TUNE_HORIZON for
+# tune.gradient_horizon (s; folder _gh<value>); CMP_REUSE: a
 # tuning.py results file whose CMA-ES and random search compare_tuned takes instead of
 # running them (benchmarks/tuning.py --reuse); CMP_METHODS: compare_tuned's --methods
 wc=(); [ -n "${TUNE_WORLD_CLIP:-}" ] && wc=(--set "tune.world_clip=$TUNE_WORLD_CLIP")
 [ -n "${TUNE_RESAMPLE:-}" ] && wc+=(--set "tune.resample=$TUNE_RESAMPLE")
 [ -n "${TUNE_SMOOTHING:-}" ] && wc+=(--set "tune.smoothing=$TUNE_SMOOTHING")
+[ -n "${TUNE_HORIZON:-}" ] && wc+=(--set "tune.gradient_horizon=$TUNE_HORIZON")
 wcdir=${TUNE_WORLD_CLIP:+_wc$TUNE_WORLD_CLIP}${TUNE_RESAMPLE:+_rs$TUNE_RESAMPLE}${TUNE_SMOOTHING:+_sm}
+wcdir=$wcdir${TUNE_HORIZON:+_gh$TUNE_HORIZON}
 reuse=(); [ -n "${CMP_REUSE:-}" ] && reuse=(--reuse "$CMP_REUSE")
 steps=("$@")
 [ ${#steps[@]} -eq 0 ] && steps=(planar tune_ch4 ch5 tune_ch4_x5 compare_ch4)

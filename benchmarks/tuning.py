@@ -64,7 +64,7 @@ def _gradient_from_run(run_dir, task, s, W, held) -> dict:
     rs = pj.get("settings", {})
     for k in ("worlds", "duration", "start_scale", "seed", "loss", "params", "learning_rate",
               "clip", "backtrack", "backtrack_tolerance", "backtrack_diverged",
-              "world_clip", "diverged_loss", "resample", "smoothing"):
+              "world_clip", "diverged_loss", "resample", "smoothing", "gradient_horizon"):
         there = rs.get(k, TUNE_DEFAULTS.get(k))  # a key newer than the run: its default
         if k in s and json.dumps(there, sort_keys=True, default=str) != json.dumps(
                 s[k], sort_keys=True, default=str):
@@ -83,7 +83,7 @@ def _gradient_from_run(run_dir, task, s, W, held) -> dict:
 
 #: overrides that change the gradient method alone: a gradient-free method of a results file
 #: whose overrides differ from this run's in these only is still reused (``--reuse``)
-GRADIENT_ONLY = ("tune.smoothing",)
+GRADIENT_ONLY = ("tune.smoothing", "tune.gradient_horizon")
 
 
 def _gradient_only(override: str) -> bool:
@@ -145,7 +145,7 @@ def _gradient_record(h, W, s, wall, best_iteration, heldout, params) -> dict:
         "learning_rate": float(s["learning_rate"]), "backtrack": s["backtrack"],
         "rejected_steps": int(sum(x.get("rejected", 0) for x in h)),
         "step_scales": [x.get("step_scale", 1.0) for x in h],
-        "smoothing": s.get("smoothing"),
+        "smoothing": s.get("smoothing"), "gradient_horizon": s.get("gradient_horizon"),
         "best_iteration": best_iteration, "heldout_loss": heldout, "params": params}
 
 

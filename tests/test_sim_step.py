@@ -156,6 +156,38 @@ def test_guard_zeroes_the_gradient_of_flagged_worlds_where_where_alone_gives_nan
     np.testing.assert_allclose(float(gs), 0.25 * 4.0, rtol=1e-15)
 
 
+def test_decay_gradient_damps_the_sensitivity_k_periods_back_by_gamma_to_the_k():
+    """x_{k+1} = a decay(x_k) + p over N periods, L = x_N: the value is the undecayed one bit
+    for bit, dL/dp = sum_j (gamma a)^j and dL/dx_0 = (gamma a)^N (closed forms); gamma = 1 is
+    the exact gradient sum_j a^j."""
+    a, N = 1.3, 12
+
+    def loss(p, x0, gamma):
+        def body(x, _):
+            x = sstep.decay_gradient(x, gamma) if gamma != 1.0 else x
+            return a * x + p, None
+        return jax.lax.scan(body, x0, None, length=N)[0]
+
+    for gamma in (1.0, 0.7, 0.0):
+        v, (gp, gx) = jax.value_and_grad(loss, argnums=(0, 1))(0.5, 0.2, gamma)
+        assert float(v) == float(loss(0.5, 0.2, 1.0))
+        ga = gamma * a
+        np.testing.assert_allclose(float(gp), sum(ga ** j for j in range(N)), rtol=1e-12)
+        np.testing.assert_allclose(float(gx), ga ** N, rtol=1e-12, atol=1e-300)
+
+
+def test_decay_tree_gradient_scales_float_leaves_and_passes_keys_and_flags():
+    tree = {"x": jnp.array([1.0, 2.0]), "key": jax.random.PRNGKey(3),
+            "flag": jnp.array(True), "n": jnp.array(4, jnp.int32)}
+    out = sstep.decay_tree_gradient(tree, 0.25)
+    for k in tree:
+        np.testing.assert_array_equal(np.asarray(out[k]), np.asarray(tree[k]))
+        assert out[k].dtype == tree[k].dtype
+    g = jax.grad(lambda x: jnp.sum(sstep.decay_tree_gradient({**tree, "x": x}, 0.25)["x"] ** 2)
+                 )(tree["x"])
+    np.testing.assert_allclose(np.asarray(g), 0.25 * 2 * np.array([1.0, 2.0]), rtol=1e-15)
+
+
 # ---------------------------------------------------------------------------------------------
 def _mjx_middle_zone(dm, mu, n, t, tsqr, v0, uv, vv, alpha, middle_zone):
     """The middle-zone terms as mujoco-mjx 3.17.0 computes them inside _LSPoint.create."""

@@ -33,6 +33,8 @@ def test_defaults_fill_an_absent_tune_section():
         ({"learning_rate": "fast"}, r"tune.learning_rate: expected a positive number"),
         ({"backtrack_diverged": 1.5}, r"tune.backtrack_diverged: expected a fraction"),
         ({"resample": "no"}, r"tune.resample: expected true or false"),
+        ({"gradient_horizon": 0}, r"tune.gradient_horizon: expected a positive time"),
+        ({"gradient_horizon": "short"}, r"tune.gradient_horizon: expected a positive time"),
     ],
 )
 def test_malformed_tune_sections_name_the_key(tune, match):
@@ -443,3 +445,21 @@ def test_malformed_smoothing_sections_name_the_key(smoothing, match):
     with pytest.raises(ConfigError, match=match):
         tune_settings({"tune": {"smoothing": smoothing}})
     assert tune_settings({})["smoothing"] is None
+
+
+def test_gradient_horizon_sets_the_engine_decay_per_control_period():
+    import math
+
+    from armhand_jax.config import load_config
+    from armhand_jax.tune.task import build
+
+    cfg = "configs/ch4_regrasp.yaml"
+    plain = build(load_config(cfg, ["tune.worlds=2"]))
+    task = build(load_config(cfg, ["tune.worlds=2", "tune.gradient_horizon=0.02"]))
+    assert plain.engine.cfg.gradient_decay == 1.0
+    period = task.engine.control_period
+    assert period == pytest.approx(1e-3)
+    assert task.engine.cfg.gradient_decay == pytest.approx(math.exp(-period / 0.02), rel=1e-15)
+    # only the gradient changes: everything else of the engine is the plain one's
+    assert task.engine.cfg.log_every == plain.engine.cfg.log_every
+    assert task.setup.randomize == plain.setup.randomize

@@ -86,6 +86,11 @@ class SimConfig:
       checkpoint: ``jax.checkpoint`` each control period.
       guard: cut the gradient of diverged worlds (custom VJP).
       limits: divergence thresholds.
+      gradient_decay: in reverse mode the cotangent of the carried state is multiplied by
+        this factor at each control period (:func:`~armhand_jax.sim.step.decay_gradient`):
+        the loss's sensitivity to a state k periods back, and to the params through it,
+        is damped by ``gradient_decay**k``. 1 (default): the exact gradient. The rollout's
+        values are the same bit for bit.
       unroll_substeps: unroll factor of the physics-substep loop (default 1: a loop). Three
         nested XLA loops (log records, control periods, substeps) made XLA's CPU compiler
         need 4.1 GB for a 9-dof test world and more than 12 GB for the chapter 5 world (two
@@ -101,6 +106,7 @@ class SimConfig:
     guard: bool = True
     limits: sstep.DivergenceLimits = sstep.DivergenceLimits()
     unroll_substeps: int | None = None
+    gradient_decay: float = 1.0
 
     def substep_unroll(self, substeps: int) -> int:
         if self.unroll_substeps is not None:
@@ -249,6 +255,8 @@ class Engine:
             ts = tick0 + i * (L * S)
 
             def per(c2, k):
+                if self.cfg.gradient_decay != 1.0:
+                    c2 = sstep.decay_tree_gradient(c2, self.cfg.gradient_decay)
                 return self.masked_period(params, model, c2, ts + k * S)
 
             c_new, (cmds, infos) = jax.lax.scan(per, c, jnp.arange(L, dtype=jnp.int32))

@@ -32,6 +32,7 @@ which it first diverges).
 
 from __future__ import annotations
 
+import functools
 import importlib.metadata
 from collections.abc import Callable
 from typing import Any, NamedTuple
@@ -39,6 +40,7 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 import mujoco
+import numpy as np
 from mujoco import mjx
 from mujoco.mjx._src import collision_driver, constraint, passive, sensor, smooth, solver, support
 from mujoco.mjx._src import forward as mjx_forward
@@ -490,6 +492,41 @@ def _select_zero(flag: jax.Array, c):
     if getattr(c, "dtype", None) == jax.dtypes.float0:
         return c
     return jnp.where(flag, jnp.zeros_like(c), c)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(1,))
+def decay_gradient(x: jax.Array, gamma: float) -> jax.Array:
+    """The identity on ``x`` in the forward pass; in reverse mode its cotangent is multiplied
+    by ``gamma`` (a static float in [0, 1]).
+
+    Placed on the carried state at each control period of a rollout
+    (``SimConfig.gradient_decay``), the sensitivity of a later loss to an earlier state, and so
+    to the params through it, decays as ``gamma**k`` over ``k`` periods: the temporal gradient
+    decay (soft truncation of backpropagation through time) used against the exploding
+    gradients of long contact-rich horizons. ``gamma = 1`` is the exact gradient, ``0`` the
+    one-period truncated one. The value is never changed, bit for bit."""
+    return x
+
+
+def _decay_fwd(x, gamma):
+    return x, None
+
+
+def _decay_bwd(gamma, _, ct):
+    return (ct * jnp.asarray(gamma, ct.dtype),)
+
+
+decay_gradient.defvjp(_decay_fwd, _decay_bwd)
+
+
+def decay_tree_gradient(tree, gamma: float):
+    """:func:`decay_gradient` on every inexact (floating) leaf of ``tree``; integer and bool
+    leaves (keys, counters, flags) pass untouched."""
+    def one(x):
+        if isinstance(x, jax.Array | np.ndarray) and jnp.issubdtype(x.dtype, jnp.inexact):
+            return decay_gradient(x, float(gamma))
+        return x
+    return jax.tree_util.tree_map(one, tree)
 
 
 def guarded(fn: Callable[..., tuple[Any, jax.Array]]) -> Callable[..., tuple[Any, jax.Array]]:

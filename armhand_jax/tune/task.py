@@ -30,6 +30,9 @@ The ``tune`` section of a config (all keys optional; defaults in :data:`TUNE_DEF
       smoothing: null         # {start: 0.3, end: 0.0, schedule: linear}: Gaussian smoothing of
                               # the gradient: each world's params perturbed by sigma x N(0, 1)
                               # in log-gain units (world_mean_loss); the loss stays unperturbed
+      gradient_horizon: null  # s > 0: temporal gradient decay, the backpropagated sensitivity
+                              # to the carried state damped by exp(-period / horizon) per
+                              # control period (SimConfig.gradient_decay); values unchanged
       loss:                   # per-world loss = sum of weight * term (each term is 1 at its scale)
         position: {weight: 1.0, scale: 1.0e-3}    # mean |p_od - p_o|^2 / scale^2   (m);
                                                   # axes: [1] counts only those world axes
@@ -145,6 +148,7 @@ TUNE_DEFAULTS: dict = {
     "validate_worlds": 4,
     "temperature": None,      # {start, end, schedule}: anneal relaxed switching (tune.anneal)
     "smoothing": None,        # {start, end, schedule}: sigma of the gradient's perturbation
+    "gradient_horizon": None,  # s: e-folding time of the backpropagated state sensitivity
     "loss": {
         "position": {"weight": 1.0, "scale": 1e-3},
         "orientation": {"weight": 1.0, "scale": 1e-2},
@@ -287,6 +291,12 @@ def tune_settings(cfg) -> dict:
                            or not math.isfinite(wc) or not wc > 0):
         raise ConfigError(f"tune.world_clip: expected a positive number (times the median "
                           f"world's gradient norm) or null, got {wc!r}")
+    gh = out["gradient_horizon"]
+    if gh is not None and (isinstance(gh, bool) or not isinstance(gh, int | float)
+                           or not math.isfinite(gh) or not gh > 0):
+        raise ConfigError(f"tune.gradient_horizon: expected a positive time in s (the "
+                          f"e-folding time of the gradient through the state) or null, got "
+                          f"{gh!r}")
     if out["smoothing"] is not None:  # checked here, so that a bad section fails at build
         from armhand_jax.tune.anneal import schedule_from_settings
 
@@ -813,6 +823,16 @@ def replans(cfg, settings: Mapping) -> bool:
     return named or settings.get("temperature") is not None
 
 
+def with_gradient_horizon(st, horizon: float):
+    """The setup ``st`` with its engine's gradient decayed with e-folding time ``horizon`` s:
+    ``SimConfig.gradient_decay = exp(-control period / horizon)`` (``tune.gradient_horizon``).
+    Only the reverse pass changes; every rollout value stays the same."""
+    eng = st.engine
+    gamma = math.exp(-eng.control_period / horizon)
+    eng = dataclasses.replace(eng, cfg=dataclasses.replace(eng.cfg, gradient_decay=gamma))
+    return dataclasses.replace(st, engine=eng)
+
+
 def build(cfg) -> TuneTask:
     """The tuning problem of a loaded config (controller, worlds and loss from its sections)."""
     from armhand_jax.sim.setup import from_config
@@ -825,6 +845,8 @@ def build(cfg) -> TuneTask:
                           "(parallel_force, tune.params naming planner.*) has a plan in the "
                           "rollout to score")
     st = from_config(cfg)
+    if settings["gradient_horizon"] is not None:
+        st = with_gradient_horizon(st, float(settings["gradient_horizon"]))
     params = st.params
     fields = _fields(params)
     names = settings["params"]
