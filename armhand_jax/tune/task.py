@@ -286,17 +286,14 @@ def tune_settings(cfg) -> dict:
                            or not 0.0 <= bd <= 1.0):
         raise ConfigError(f"tune.backtrack_diverged: expected a fraction of the worlds in "
                           f"[0, 1] or null, got {bd!r}")
-    wc = out["world_clip"]
-    if wc is not None and (isinstance(wc, bool) or not isinstance(wc, int | float)
-                           or not math.isfinite(wc) or not wc > 0):
-        raise ConfigError(f"tune.world_clip: expected a positive number (times the median "
-                          f"world's gradient norm) or null, got {wc!r}")
-    gh = out["gradient_horizon"]
-    if gh is not None and (isinstance(gh, bool) or not isinstance(gh, int | float)
-                           or not math.isfinite(gh) or not gh > 0):
-        raise ConfigError(f"tune.gradient_horizon: expected a positive time in s (the "
-                          f"e-folding time of the gradient through the state) or null, got "
-                          f"{gh!r}")
+    for k, what in (("world_clip", "a positive number (times the median world's gradient "
+                                   "norm)"),
+                    ("gradient_horizon", "a positive time in s (the e-folding time of the "
+                                         "gradient through the state)")):
+        v = out[k]
+        if v is not None and (isinstance(v, bool) or not isinstance(v, int | float)
+                              or not math.isfinite(v) or not v > 0):
+            raise ConfigError(f"tune.{k}: expected {what} or null, got {v!r}")
     if out["smoothing"] is not None:  # checked here, so that a bad section fails at build
         from armhand_jax.tune.anneal import schedule_from_settings
 
