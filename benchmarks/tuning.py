@@ -81,9 +81,11 @@ def _gradient_from_run(run_dir, task, s, W, held) -> dict:
                                best)}
 
 
-#: overrides that change the gradient method alone: a gradient-free method of a results file
-#: whose overrides differ from this run's in these only is still reused (``--reuse``)
-GRADIENT_ONLY = ("tune.smoothing", "tune.gradient_horizon")
+#: overrides that change the gradient method alone (its optimizer, step control, smoothing and
+#: damping; the baselines read none of them): a gradient-free method of a results file whose
+#: overrides differ from this run's in these only is still reused (``--reuse``)
+GRADIENT_ONLY = ("tune.smoothing", "tune.gradient_horizon", "tune.learning_rate", "tune.clip",
+                 "tune.backtrack", "tune.backtrack_tolerance", "tune.backtrack_diverged")
 
 
 def _gradient_only(override: str) -> bool:

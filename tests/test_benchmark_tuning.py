@@ -66,6 +66,9 @@ def test_reuse_across_a_gradient_only_override_takes_the_baselines_alone(tuning,
     assert tuning._gradient_only(sm) and tuning._gradient_only("tune.smoothing.start=0.1")
     assert not tuning._gradient_only("tune.smoothing_x=1")
     assert tuning._gradient_only("tune.gradient_horizon=0.02")
+    assert tuning._gradient_only("tune.learning_rate=0.4")
+    assert not tuning._gradient_only("tune.learning_rate_x=0.4")
+    assert not tuning._gradient_only("tune.worlds=8")
     # any other difference still refuses
     with pytest.raises(ConfigError, match="overrides"):
         tuning._reused_methods(str(p), _res(overrides=["tune.worlds=1", sm], methods={}),
