@@ -81,11 +81,13 @@ def _gradient_from_run(run_dir, task, s, W, held) -> dict:
                                best)}
 
 
-#: overrides that change the gradient method alone (its optimizer, step control, smoothing and
-#: damping; the baselines read none of them): a gradient-free method of a results file whose
-#: overrides differ from this run's in these only is still reused (``--reuse``)
+#: overrides that change the gradient method alone (its optimizer, step control, the per-world
+#: clip of its batch mean, smoothing and damping; the loss values the baselines score are the
+#: same under any of them): a gradient-free method of a results file whose overrides differ
+#: from this run's in these only is still reused (``--reuse``)
 GRADIENT_ONLY = ("tune.smoothing", "tune.gradient_horizon", "tune.learning_rate", "tune.clip",
-                 "tune.backtrack", "tune.backtrack_tolerance", "tune.backtrack_diverged")
+                 "tune.backtrack", "tune.backtrack_tolerance", "tune.backtrack_diverged",
+                 "tune.world_clip")
 
 
 def _gradient_only(override: str) -> bool:

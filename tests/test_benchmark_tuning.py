@@ -69,6 +69,8 @@ def test_reuse_across_a_gradient_only_override_takes_the_baselines_alone(tuning,
     assert tuning._gradient_only("tune.learning_rate=0.4")
     assert not tuning._gradient_only("tune.learning_rate_x=0.4")
     assert not tuning._gradient_only("tune.worlds=8")
+    assert tuning._gradient_only("tune.world_clip=null")
+    assert not tuning._gradient_only("tune.resample=false")  # the baselines' key changes
     # any other difference still refuses
     with pytest.raises(ConfigError, match="overrides"):
         tuning._reused_methods(str(p), _res(overrides=["tune.worlds=1", sm], methods={}),
