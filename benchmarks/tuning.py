@@ -239,7 +239,10 @@ def main(argv=None) -> dict:
                     help="take each method of --methods that this earlier results file holds "
                          "from it instead of running it (same config, overrides, worlds, "
                          "duration, start and device kind), e.g. to add random search to an "
-                         "earlier gradient/CMA-ES comparison")
+                         "earlier gradient/CMA-ES comparison; overrides of the gradient "
+                         "method alone (GRADIENT_ONLY: learning rate, clip, backtracking, "
+                         "world_clip, smoothing, gradient_horizon) may differ, and then the "
+                         "gradient runs here")
     ap.add_argument("--x64", action="store_true")
     ap.add_argument("--json", default=None)
     ap.add_argument("--no-progress", action="store_true")
