@@ -95,8 +95,12 @@ def _gradient_only(override: str) -> bool:
     return any(key == g or key.startswith(g + ".") for g in GRADIENT_ONLY)
 
 
-def _reused_methods(path, res, methods) -> dict:
+def _reused_methods(path, res, methods, counts=None) -> dict:
     """The records of ``methods`` from an earlier results file of this script (``--reuse``).
+
+    ``counts``: the steps each method is to take here (``{"gradient": iterations, "cma_es":
+    generations, ...}``); a record of another length is not reused, so that method runs again
+    with this run's count (None, or a method not named: any length).
 
     Refuses a file of another problem or machine: its config, overrides (as a set), controller,
     tuned params, worlds, duration, start and device kind must be this run's, and its held-out
@@ -125,8 +129,14 @@ def _reused_methods(path, res, methods) -> dict:
                           "here")
     out = {}
     for m in methods:
-        if m in old.get("methods", {}):
-            out[m] = {**old["methods"][m], "reused_from": os.path.basename(path),
+        rec = old.get("methods", {}).get(m)
+        want = (counts or {}).get(m)
+        if rec is not None and want is not None and len(rec["losses"]) != want:
+            print(f"--reuse {path}: its {m} took {len(rec['losses'])} steps, not {want}: "
+                  "run again here")
+            continue
+        if rec is not None:
+            out[m] = {**rec, "reused_from": os.path.basename(path),
                       "reused_run_date": old.get("date")}
     return out
 
@@ -242,7 +252,8 @@ def main(argv=None) -> dict:
                          "earlier gradient/CMA-ES comparison; overrides of the gradient "
                          "method alone (GRADIENT_ONLY: learning rate, clip, backtracking, "
                          "world_clip, smoothing, gradient_horizon) may differ, and then the "
-                         "gradient runs here")
+                         "gradient runs here; so does a method whose record there has another "
+                         "number of steps than --iterations (gradient) or --generations")
     ap.add_argument("--x64", action="store_true")
     ap.add_argument("--json", default=None)
     ap.add_argument("--no-progress", action="store_true")
@@ -284,7 +295,8 @@ def main(argv=None) -> dict:
     res["start_heldout_loss"] = l_start
     res["heldout_compile_and_eval_s"] = time.perf_counter() - t0
     if a.reuse:
-        res["methods"].update(_reused_methods(a.reuse, res, a.methods))
+        counts = {"gradient": iters, "cma_es": gens, "random_search": gens}
+        res["methods"].update(_reused_methods(a.reuse, res, a.methods, counts))
         save()
 
     todo = [m for m in a.methods if m not in res["methods"]]  # not taken from --reuse

@@ -77,6 +77,22 @@ def test_reuse_across_a_gradient_only_override_takes_the_baselines_alone(tuning,
                                ["cma_es"])
 
 
+def test_reuse_runs_again_a_method_of_another_step_count(tuning, tmp_path, capsys):
+    p = tmp_path / "old.json"
+    p.write_text(json.dumps(_res()))
+    here = _res(methods={})
+    # the file's gradient took 2 iterations and its CMA-ES 2 generations
+    got = tuning._reused_methods(str(p), here, ["gradient", "cma_es"],
+                                 {"gradient": 4, "cma_es": 2})
+    assert list(got) == ["cma_es"]
+    assert "its gradient took 2 steps, not 4" in capsys.readouterr().out
+    got = tuning._reused_methods(str(p), here, ["gradient", "cma_es"],
+                                 {"gradient": 2, "cma_es": 3})
+    assert list(got) == ["gradient"]
+    assert list(tuning._reused_methods(str(p), here, ["gradient", "cma_es"])) == [
+        "gradient", "cma_es"]  # no counts: any length
+
+
 def test_a_smoothed_gradient_step_counts_two_batches(tuning):
     h = [{"loss": 3.0, "wall_time_s": 1.0, "nonfinite_grad_entries": 0}] * 3
     s = {"learning_rate": 0.5, "backtrack": 0.5}
