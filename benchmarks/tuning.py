@@ -250,10 +250,10 @@ def main(argv=None) -> dict:
                          "from it instead of running it (same config, overrides, worlds, "
                          "duration, start and device kind), e.g. to add random search to an "
                          "earlier gradient/CMA-ES comparison; overrides of the gradient "
-                         "method alone (GRADIENT_ONLY: learning rate, clip, backtracking, "
-                         "world_clip, smoothing, gradient_horizon) may differ, and then the "
-                         "gradient runs here; so does a method whose record there has another "
-                         "number of steps than --iterations (gradient) or --generations")
+                         "method alone (" + ", ".join(GRADIENT_ONLY) + ") may differ, and "
+                         "then the gradient runs here; so does a method whose record there "
+                         "has another number of steps than --iterations (gradient) or "
+                         "--generations")
     ap.add_argument("--x64", action="store_true")
     ap.add_argument("--json", default=None)
     ap.add_argument("--no-progress", action="store_true")
