@@ -395,3 +395,52 @@ def test_tree_norm_and_the_clip_stay_finite_where_the_squares_overflow():
     np.testing.assert_allclose(np.asarray(out["a"]), np.array([1.0, -3.0]) / np.sqrt(14.0),
                                rtol=1e-5)
     np.testing.assert_allclose(float(tree_norm(out)), 1.0, rtol=1e-5)
+
+
+def test_a_learning_rate_factor_takes_the_steps_of_adam_with_that_schedule(tmp_path):
+    """``learning_rate_factor`` against optax's own schedule: adam at ``lr0`` with the update of
+    iteration i times ``f_i`` takes the steps of ``optax.adam(lr0 * f_i)`` (no backtracking,
+    where the optimizer's count is the iteration); a stopped and resumed run ends the same."""
+    import optax
+
+    from armhand_jax.tune.task import learning_rate_factor
+
+    target = jnp.array([2.0, -1.0, 0.5])
+
+    def loss(p, key):
+        return jnp.sum((p["x"] - target) ** 2 * jnp.array([1.0, 4.0, 0.25])), {}
+
+    n, lr0, lr1 = 12, 0.3, 0.03
+    f = learning_rate_factor({"learning_rate": lr0, "learning_rate_end": lr1}, n)
+    np.testing.assert_allclose([f(0), f(n - 1)], [1.0, lr1 / lr0], rtol=1e-12)
+    start = {"x": jnp.zeros(3)}
+    ours = run(loss, start, {"x": "identity"}, iterations=n, progress=False,
+               optimizer=default_optimizer(lr0, 1.0), learning_rate_factor=f)
+    sched = optax.exponential_decay(lr0, transition_steps=n - 1, decay_rate=lr1 / lr0)
+    ref = run(loss, start, {"x": "identity"}, iterations=n, progress=False,
+              optimizer=optax.chain(optax.clip_by_global_norm(1.0), optax.adam(sched)))
+    const = run(loss, start, {"x": "identity"}, iterations=n, progress=False,
+                optimizer=default_optimizer(lr0, 1.0))
+    np.testing.assert_allclose(ours.params["x"], ref.params["x"], rtol=1e-5, atol=1e-6)
+    assert not np.allclose(ours.params["x"], const.params["x"], atol=1e-3)  # the factor acts
+    np.testing.assert_allclose([h["learning_rate_factor"] for h in ours.history],
+                               [f(i) for i in range(n)])
+    kw = dict(iterations=n, progress=False, optimizer=default_optimizer(lr0, 1.0),
+              learning_rate_factor=f, out_dir=str(tmp_path), checkpoint_every=2)
+    run(loss, start, {"x": "identity"}, stop_after=5, **kw)
+    res = run(loss, start, {"x": "identity"}, resume=True, **kw)
+    assert res.resumed_from == 5  # stop_after checkpoints where it stops
+    np.testing.assert_array_equal(res.params["x"], ours.params["x"])
+
+
+def test_a_learning_rate_end_is_checked_and_null_keeps_the_rate():
+    from armhand_jax.tune.task import learning_rate_factor, tune_settings
+
+    assert learning_rate_factor(tune_settings({})) is None
+    s = tune_settings({"tune": {"learning_rate": 0.2, "learning_rate_end": 0.02,
+                                "iterations": 3}})
+    f = learning_rate_factor(s)
+    np.testing.assert_allclose([f(0), f(1), f(2)], [1.0, 0.1 ** 0.5, 0.1], rtol=1e-12)
+    for bad in (0.0, -0.1, "fast", True):
+        with pytest.raises(ConfigError, match="tune.learning_rate_end"):
+            tune_settings({"tune": {"learning_rate_end": bad}})

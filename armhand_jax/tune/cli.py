@@ -113,6 +113,7 @@ def _tune(args) -> int:
               out_dir=out, checkpoint_every=int(s["checkpoint_every"]), resume=args.resume,
               progress=not args.no_progress, temperature=task.schedule(),
               smoothing=task.smoothing_schedule(),
+              learning_rate_factor=task.learning_rate_factor(),
               resample=bool(s["resample"]), **backtrack_args(s))
     wall = time.perf_counter() - t0
     with open(os.path.join(out, "params.json")) as f:

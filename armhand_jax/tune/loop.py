@@ -33,7 +33,13 @@ optimises the unconstrained leaves of :mod:`armhand_jax.tune.transforms`:
   history, best params with their optimizer state and gradient, step scale) is written
   atomically to ``out_dir/checkpoint.pkl``; ``resume=True`` continues from it
   to the same result as an uninterrupted run (a killed run loses at most the iterations since
-  its last checkpoint).
+  its last checkpoint);
+- with ``learning_rate_factor`` (``i -> f_i``, ``tune.learning_rate_end``) the update of
+  iteration ``i`` is multiplied by ``f_i``: an adam update is proportional to its learning rate,
+  so this is the learning-rate schedule ``f_i`` times the optimizer's rate (without
+  backtracking the same steps as ``optax.adam(schedule)``: the moments do not depend on the
+  rate). A function of the iteration alone, it resumes with the run; a retaken step takes it
+  on top of its ``step_scale``.
 """
 
 from __future__ import annotations
@@ -177,6 +183,7 @@ def run(
     backtrack_diverged: float | None = None,
     resample: bool = True,
     smoothing: Callable[[int], float] | None = None,
+    learning_rate_factor: Callable[[int], float] | None = None,
 ) -> TuneResult:
     """Tune ``params0`` for ``iterations`` steps of ``optimizer`` (default adam + clipping).
 
@@ -201,6 +208,9 @@ def run(
         also given ``smoothing=(sigma_i, i)`` (traced: one compilation) and returns the loss
         of the params with the gradient of its Gaussian smoothing
         (:meth:`armhand_jax.tune.task.TuneTask.loss_fn`); sigma is recorded in the history.
+      learning_rate_factor: a schedule ``i -> f_i`` multiplying iteration ``i``'s update (the
+        learning rate of the optimizer times ``f_i``; ``tune.learning_rate_end``, see
+        :meth:`armhand_jax.tune.task.TuneTask.learning_rate_factor`); recorded in the history.
     """
     if iterations < 0:
         raise ConfigError(f"tune.iterations must be >= 0, got {iterations}")
@@ -304,6 +314,7 @@ def run(
         T = 0.0 if temperature is None else float(temperature(it))
         sigma = 0.0 if smoothing is None else float(smoothing(it))
         sm = (jnp.asarray(sigma), jnp.asarray(it, jnp.uint32))
+        lr_f = 1.0 if learning_rate_factor is None else float(learning_rate_factor(it))
         (loss, aux), grads = grad_fn(raw, key, jnp.asarray(T), sm)
         lv = float(loss)
         n_div = float(aux["diverged"]) if "diverged" in aux else None
@@ -316,13 +327,13 @@ def run(
         if rejected:  # back to the best params and their optimizer state, a shorter step
             step_scale *= backtrack
             raw, opt_state, _, _ = apply(best_raw, best_state, best_grads, best_loss,
-                                         step_scale)
+                                         step_scale * lr_f)
             gnorm, n_bad = grad_stats(grads)  # of the rejected evaluation, for the record
         else:
             if np.isfinite(lv) and lv < best_loss:  # the params evaluated
                 best_raw, best_it, best_loss = raw, it, lv
                 best_state, best_grads, best_diverged = opt_state, grads, n_div
-            raw, opt_state, gnorm, n_bad = apply(raw, opt_state, grads, lv, step_scale)
+            raw, opt_state, gnorm, n_bad = apply(raw, opt_state, grads, lv, step_scale * lr_f)
         loss = lv
         rec = {"iteration": it, "loss": loss, "grad_norm": float(gnorm),
                "nonfinite_grad_entries": int(n_bad), "wall_time_s": time.perf_counter() - t0}
@@ -333,6 +344,8 @@ def run(
             rec["temperature"] = T
         if smoothing is not None:
             rec["smoothing_sigma"] = sigma
+        if learning_rate_factor is not None:
+            rec["learning_rate_factor"] = lr_f
         peak = peak_memory_bytes()
         if peak is not None:  # the process's device-memory high-water mark so far
             rec["peak_memory_bytes"] = peak

@@ -10,6 +10,8 @@ The ``tune`` section of a config (all keys optional; defaults in :data:`TUNE_DEF
       duration: 0.5           # s of closed loop per rollout
       iterations: 50
       learning_rate: 0.05     # adam on the controller's unconstrained params (log gains)
+      learning_rate_end: null # > 0: the rate decays geometrically from learning_rate at the
+                              # first iteration to this at the last (null: constant)
       clip: 1.0               # global-norm gradient clipping
       backtrack: 0.5          # a step whose loss is not finite or over (1 + backtrack_tolerance)
       backtrack_tolerance: 1.0  # times the best is rejected and retaken from the best params
@@ -137,6 +139,7 @@ TUNE_DEFAULTS: dict = {
     "duration": 0.5,
     "iterations": 50,
     "learning_rate": 0.05,
+    "learning_rate_end": None,  # the rate at the last iteration, geometric decay (null: constant)
     "clip": 1.0,
     "backtrack": 0.5,         # reject a failed step, retake it this much shorter (null: never)
     "backtrack_tolerance": 1.0,  # a loss over (1 + this) x the best is a failed step
@@ -211,6 +214,22 @@ def backtrack_args(settings: Mapping) -> dict:
         bd = settings["backtrack_diverged"]
         out["backtrack_diverged"] = None if bd is None else float(bd) * int(settings["worlds"])
     return out
+
+
+def learning_rate_factor(settings: Mapping, iterations: int | None = None):
+    """``i -> lr_i / tune.learning_rate`` of ``tune.learning_rate_end`` over ``iterations``
+    (default ``settings["iterations"]``): geometric from 1 at the first iteration to
+    ``learning_rate_end / learning_rate`` at the last, for the ``learning_rate_factor`` of
+    :func:`armhand_jax.tune.loop.run` (None where ``learning_rate_end`` is null: a constant
+    rate)."""
+    from armhand_jax.tune.anneal import temperature_schedule
+
+    end = settings.get("learning_rate_end")
+    if end is None:
+        return None
+    n = int(settings["iterations"] if iterations is None else iterations)
+    return temperature_schedule(1.0, float(end) / float(settings["learning_rate"]), n,
+                                "geometric", "tune.learning_rate_end")
 
 
 def tune_settings(cfg) -> dict:
@@ -288,6 +307,8 @@ def tune_settings(cfg) -> dict:
                           f"[0, 1] or null, got {bd!r}")
     for k, what in (("world_clip", "a positive number (times the median world's gradient "
                                    "norm)"),
+                    ("learning_rate_end", "a positive learning rate (that of the last "
+                                          "iteration)"),
                     ("gradient_horizon", "a positive time in s (the e-folding time of the "
                                          "gradient through the state)")):
         v = out[k]
@@ -553,6 +574,11 @@ class TuneTask:
 
         n = int(self.settings["iterations"] if iterations is None else iterations)
         return schedule_from_settings(self.settings["smoothing"], n, "tune.smoothing")
+
+    def learning_rate_factor(self, iterations: int | None = None):
+        """:func:`learning_rate_factor` of this task's settings over ``iterations`` (default
+        ``tune.iterations``)."""
+        return learning_rate_factor(self.settings, iterations)
 
     def loss_fn(self, mesh=None):
         """``(tuned params dict, key) -> (loss, aux)`` for :func:`armhand_jax.tune.run`;
