@@ -18,7 +18,7 @@ export JAX_COMPILATION_CACHE_DIR=${JAX_CACHE:-/tmp/armhand_jax_cache}
 # schedule such as "{start: 0.3, end: 0.0, schedule: linear}"; folder _sm); TUNE_HORIZON for
 # tune.gradient_horizon (s; folder _gh<value>); TUNE_LR and TUNE_LR_END for tune.learning_rate
 # and tune.learning_rate_end (the geometric decay's last rate; folders _lr<value>,
-# _lre<value>); CMP_REUSE: a
+# _lre<value>); TUNE_GROWTH for tune.backtrack_growth (folder _bg<value>); CMP_REUSE: a
 # tuning.py results file whose CMA-ES and random search compare_tuned takes instead of
 # running them (benchmarks/tuning.py --reuse); CMP_METHODS: compare_tuned's --methods
 wc=(); [ -n "${TUNE_WORLD_CLIP:-}" ] && wc=(--set "tune.world_clip=$TUNE_WORLD_CLIP")
@@ -26,8 +26,9 @@ wc=(); [ -n "${TUNE_WORLD_CLIP:-}" ] && wc=(--set "tune.world_clip=$TUNE_WORLD_C
 [ -n "${TUNE_SMOOTHING:-}" ] && wc+=(--set "tune.smoothing=$TUNE_SMOOTHING")
 [ -n "${TUNE_HORIZON:-}" ] && wc+=(--set "tune.gradient_horizon=$TUNE_HORIZON")
 [ -n "${TUNE_LR_END:-}" ] && wc+=(--set "tune.learning_rate_end=$TUNE_LR_END")
+[ -n "${TUNE_GROWTH:-}" ] && wc+=(--set "tune.backtrack_growth=$TUNE_GROWTH")
 wcdir=${TUNE_WORLD_CLIP:+_wc$TUNE_WORLD_CLIP}${TUNE_RESAMPLE:+_rs$TUNE_RESAMPLE}${TUNE_SMOOTHING:+_sm}
-wcdir=$wcdir${TUNE_HORIZON:+_gh$TUNE_HORIZON}${TUNE_LR:+_lr$TUNE_LR}${TUNE_LR_END:+_lre$TUNE_LR_END}
+wcdir=$wcdir${TUNE_HORIZON:+_gh$TUNE_HORIZON}${TUNE_LR:+_lr$TUNE_LR}${TUNE_LR_END:+_lre$TUNE_LR_END}${TUNE_GROWTH:+_bg$TUNE_GROWTH}
 reuse=(); [ -n "${CMP_REUSE:-}" ] && reuse=(--reuse "$CMP_REUSE")
 steps=("$@")
 [ ${#steps[@]} -eq 0 ] && steps=(planar tune_ch4 ch5 tune_ch4_x5 compare_ch4)

@@ -64,6 +64,7 @@ def _gradient_from_run(run_dir, task, s, W, held) -> dict:
     rs = pj.get("settings", {})
     for k in ("worlds", "duration", "start_scale", "seed", "loss", "params", "learning_rate",
               "learning_rate_end", "clip", "backtrack", "backtrack_tolerance", "backtrack_diverged",
+              "backtrack_growth",
               "world_clip", "diverged_loss", "resample", "smoothing", "gradient_horizon"):
         there = rs.get(k, TUNE_DEFAULTS.get(k))  # a key newer than the run: its default
         if k in s and json.dumps(there, sort_keys=True, default=str) != json.dumps(
@@ -88,6 +89,7 @@ def _gradient_from_run(run_dir, task, s, W, held) -> dict:
 GRADIENT_ONLY = ("tune.smoothing", "tune.gradient_horizon", "tune.learning_rate",
                  "tune.learning_rate_end", "tune.clip",
                  "tune.backtrack", "tune.backtrack_tolerance", "tune.backtrack_diverged",
+                 "tune.backtrack_growth",
                  "tune.world_clip")
 
 
@@ -159,6 +161,7 @@ def _gradient_record(h, W, s, wall, best_iteration, heldout, params) -> dict:
         "nonfinite_grad_iterations": int(sum(x["nonfinite_grad_entries"] > 0 for x in h)),
         "learning_rate": float(s["learning_rate"]),
         "learning_rate_end": s.get("learning_rate_end"), "backtrack": s["backtrack"],
+        "backtrack_growth": s.get("backtrack_growth"),
         "rejected_steps": int(sum(x.get("rejected", 0) for x in h)),
         "step_scales": [x.get("step_scale", 1.0) for x in h],
         "smoothing": s.get("smoothing"), "gradient_horizon": s.get("gradient_horizon"),

@@ -444,3 +444,54 @@ def test_a_learning_rate_end_is_checked_and_null_keeps_the_rate():
     for bad in (0.0, -0.1, "fast", True):
         with pytest.raises(ConfigError, match="tune.learning_rate_end"):
             tune_settings({"tune": {"learning_rate_end": bad}})
+
+
+def test_backtrack_growth_lengthens_a_shortened_step_after_each_new_best(tmp_path):
+    """``backtrack_growth``: a spike at a = 1 rejects the first full step (scale halved), and
+    each later step that sets a new best grows the scale back by the factor, up to 1; without
+    it the scale stays halved. The recorded scales follow that rule step by step, the grown
+    run gets nearer the minimum at a = 3 in as many steps, and a resumed run ends the same."""
+
+    def loss_fn(p, key):
+        a = p["a"]
+        return (a - 3.0) ** 2 + 1e3 * jnp.exp(-(((a - 1.0) / 0.1) ** 2)), {}
+
+    p0, spec = {"a": jnp.asarray(0.0)}, {"a": "identity"}
+    kw = dict(iterations=8, optimizer=default_optimizer(1.0, 100.0), progress=False,
+              backtrack=0.5)
+    plain = run(loss_fn, p0, spec, **kw)
+    grown = run(loss_fn, p0, spec, backtrack_growth=2.0, **kw)
+    for res, g in ((plain, 1.0), (grown, 2.0)):
+        h, scale, best = res.history, 1.0, float("inf")
+        for i, x in enumerate(h):
+            if x["rejected"]:
+                scale *= 0.5
+            elif x["loss"] < best:
+                scale = min(1.0, scale * g) if i > 0 else scale
+                best = x["loss"]
+            assert x["step_scale"] == pytest.approx(scale), (g, i)
+        assert h[1]["rejected"] == 1  # the step onto the spike
+    sp = [x["step_scale"] for x in plain.history]
+    assert sp[2] == 0.5 and all(b <= a for a, b in zip(sp[:-1], sp[1:], strict=True))  # never grows back
+    assert grown.history[2]["step_scale"] == 1.0
+    assert grown.best_loss < plain.best_loss
+    kw2 = dict(kw, backtrack_growth=2.0, out_dir=str(tmp_path), checkpoint_every=3)
+    run(loss_fn, p0, spec, stop_after=4, **kw2)
+    again = run(loss_fn, p0, spec, resume=True, **kw2)
+    assert again.resumed_from == 4
+    np.testing.assert_array_equal(again.params["a"], grown.params["a"])
+    for bad in (1.0, 0.5):
+        with pytest.raises(ConfigError, match="backtrack_growth"):
+            run(loss_fn, p0, spec, iterations=1, progress=False, backtrack=0.5,
+                backtrack_growth=bad)
+
+
+def test_a_backtrack_growth_in_a_config_is_checked_and_passed_on():
+    from armhand_jax.tune.task import backtrack_args, tune_settings
+
+    assert "backtrack_growth" not in backtrack_args(tune_settings({}))
+    s = tune_settings({"tune": {"backtrack_growth": 1.5}})
+    assert backtrack_args(s)["backtrack_growth"] == 1.5
+    for bad in (1.0, 0.9, "2", True, float("inf")):
+        with pytest.raises(ConfigError, match="tune.backtrack_growth"):
+            tune_settings({"tune": {"backtrack_growth": bad}})

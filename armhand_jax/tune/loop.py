@@ -28,7 +28,9 @@ optimises the unconstrained leaves of :mod:`armhand_jax.tune.transforms`:
   best params': a diverged world counts at a constant (``tune.diverged_loss``), and from a start
   whose running worlds score above that constant (the 5x detuned start over 10 ms scores about
   1e7 against the constant's 1e6) a step that makes every world diverge would otherwise look
-  like an improvement, and become the best;
+  like an improvement, and become the best; with ``backtrack_growth`` (a factor > 1) the step
+  scale grows back by it, up to 1, after each step whose evaluation set a new best (a trust
+  region that widens on success, where the plain cumulative halving never recovers its length);
 - every ``checkpoint_every`` iterations the whole state (iteration, params, optimizer state,
   history, best params with their optimizer state and gradient, step scale) is written
   atomically to ``out_dir/checkpoint.pkl``; ``resume=True`` continues from it
@@ -181,6 +183,7 @@ def run(
     backtrack: float | None = None,
     backtrack_tolerance: float = 1.0,
     backtrack_diverged: float | None = None,
+    backtrack_growth: float | None = None,
     resample: bool = True,
     smoothing: Callable[[int], float] | None = None,
     learning_rate_factor: Callable[[int], float] | None = None,
@@ -202,6 +205,9 @@ def run(
       backtrack_tolerance: a loss over ``(1 + this)`` times the best is a failed step.
       backtrack_diverged: more diverged worlds than the best params' plus this is a failed step
         (None: the diverged count is not looked at); needs ``backtrack``.
+      backtrack_growth: after a step whose evaluation is a new best, the step scale is
+        multiplied by this (> 1), up to 1 (None: a shortened step stays short); needs
+        ``backtrack``.
       resample: a new key every iteration (``fold_in(PRNGKey(seed), i)``); False: iteration
         0's key for all of them (``tune.resample``).
       smoothing: a schedule ``i -> sigma_i`` (``tune.smoothing``); with one, ``loss_fn`` is
@@ -223,6 +229,8 @@ def run(
     if backtrack_diverged is not None and not backtrack_diverged >= 0.0:
         raise ConfigError(f"tune.backtrack_diverged must be >= 0 or null, got "
                           f"{backtrack_diverged}")
+    if backtrack_growth is not None and not backtrack_growth > 1.0:
+        raise ConfigError(f"tune.backtrack_growth must be > 1 or null, got {backtrack_growth}")
     opt = optimizer or default_optimizer()
     # strongly typed leaves: an update returns strong arrays, and a weakly typed start (a leaf
     # made from a Python float) would make the second iteration compile the gradient again
@@ -331,6 +339,8 @@ def run(
             gnorm, n_bad = grad_stats(grads)  # of the rejected evaluation, for the record
         else:
             if np.isfinite(lv) and lv < best_loss:  # the params evaluated
+                if backtrack_growth is not None and best_grads is not None:
+                    step_scale = min(1.0, step_scale * backtrack_growth)
                 best_raw, best_it, best_loss = raw, it, lv
                 best_state, best_grads, best_diverged = opt_state, grads, n_div
             raw, opt_state, gnorm, n_bad = apply(raw, opt_state, grads, lv, step_scale * lr_f)

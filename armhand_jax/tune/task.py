@@ -20,6 +20,8 @@ The ``tune`` section of a config (all keys optional; defaults in :data:`TUNE_DEF
                               # worlds diverge beyond the best params' count (null: not looked
                               # at) -- a diverged world's constant can be below a detuned
                               # start's loss, where divergence would pass for progress
+      backtrack_growth: null  # > 1: after a step that sets a new best the step length grows
+                              # back by this factor, up to the full step (null: it stays short)
       world_clip: null        # c > 0: each world's gradient is clipped to c x the median of
                               # the worlds' gradient norms before the mean (world_mean_loss)
       resample: true          # a new sensor-noise key every iteration; false: iteration 0's
@@ -144,6 +146,7 @@ TUNE_DEFAULTS: dict = {
     "backtrack": 0.5,         # reject a failed step, retake it this much shorter (null: never)
     "backtrack_tolerance": 1.0,  # a loss over (1 + this) x the best is a failed step
     "backtrack_diverged": 0.05,  # so is this fraction of the worlds more diverged than the best
+    "backtrack_growth": None,  # > 1: a new best grows the shortened step back by this, up to 1
     "world_clip": None,       # each world's gradient at most this x the median world's
     "resample": True,         # a new noise key every iteration (false: iteration 0's for all)
     "checkpoint_every": 5,
@@ -213,6 +216,8 @@ def backtrack_args(settings: Mapping) -> dict:
     if "backtrack_diverged" in settings:
         bd = settings["backtrack_diverged"]
         out["backtrack_diverged"] = None if bd is None else float(bd) * int(settings["worlds"])
+    if settings.get("backtrack_growth") is not None:
+        out["backtrack_growth"] = float(settings["backtrack_growth"])
     return out
 
 
@@ -305,6 +310,11 @@ def tune_settings(cfg) -> dict:
                            or not 0.0 <= bd <= 1.0):
         raise ConfigError(f"tune.backtrack_diverged: expected a fraction of the worlds in "
                           f"[0, 1] or null, got {bd!r}")
+    bg = out["backtrack_growth"]
+    if bg is not None and (isinstance(bg, bool) or not isinstance(bg, int | float)
+                           or not math.isfinite(bg) or not bg > 1.0):
+        raise ConfigError(f"tune.backtrack_growth: expected a factor > 1 (the step length's "
+                          f"growth after a new best) or null, got {bg!r}")
     for k, what in (("world_clip", "a positive number (times the median world's gradient "
                                    "norm)"),
                     ("learning_rate_end", "a positive learning rate (that of the last "
