@@ -472,7 +472,8 @@ def test_backtrack_growth_lengthens_a_shortened_step_after_each_new_best(tmp_pat
             assert x["step_scale"] == pytest.approx(scale), (g, i)
         assert h[1]["rejected"] == 1  # the step onto the spike
     sp = [x["step_scale"] for x in plain.history]
-    assert sp[2] == 0.5 and all(b <= a for a, b in zip(sp[:-1], sp[1:], strict=True))  # never grows back
+    assert sp[2] == 0.5  # and it never grows back:
+    assert all(b <= a for a, b in zip(sp[:-1], sp[1:], strict=True))
     assert grown.history[2]["step_scale"] == 1.0
     assert grown.best_loss < plain.best_loss
     kw2 = dict(kw, backtrack_growth=2.0, out_dir=str(tmp_path), checkpoint_every=3)
