@@ -1,0 +1,52 @@
+"""``benchmarks/plot_tuning.py``: the curves it draws and the target it marks."""
+
+import json
+
+import numpy as np
+import pytest
+from bench import load_benchmark
+
+
+@pytest.fixture(scope="module")
+def pt():
+    return load_benchmark("plot_tuning")
+
+
+def _res(grad_losses, worlds=8):
+    return {"worlds": worlds, "methods": {
+        "gradient": {"losses": grad_losses, "evaluations": list(range(1, len(grad_losses) + 1))},
+        "cma_es": {"losses": [50.0, 20.0, 30.0, 10.0, 12.0], "evaluations": [16, 32, 48, 64, 80]},
+        "random_search": {"losses": [60.0, 40.0], "evaluations": [16, 32]}}}
+
+
+def test_curves_are_best_so_far_against_world_rollouts_with_the_target(pt, tmp_path):
+    coll = {"note": "two runs", "a": _res([90.0, 30.0, 45.0, 8.0]), "b": _res([70.0, 80.0])}
+    p = tmp_path / "raw.json"
+    p.write_text(json.dumps(coll))
+    one = tmp_path / "one.json"
+    one.write_text(json.dumps(_res([5.0])))
+    inputs = pt.load_inputs([f"{p}:a=first", f"{p}:b", f"{one}=one run"])
+    assert [lab for lab, _ in inputs] == ["first", "b", "one run"]
+    data = pt.curves(inputs)
+    c = data["curves"]
+    assert list(c) == ["first", "cma_es", "random_search", "b", "one run"]  # baselines once
+    np.testing.assert_array_equal(c["first"][0], [8.0, 16.0, 24.0, 32.0])  # x 8 worlds
+    np.testing.assert_array_equal(c["first"][1], [90.0, 30.0, 30.0, 8.0])
+    np.testing.assert_array_equal(c["cma_es"][1], [50.0, 20.0, 20.0, 10.0, 10.0])
+    # CMA-ES first reaches its best (10) after 4 generations of 16 evaluations of 8 worlds
+    assert data["target"] == {"loss": 10.0, "rollouts": 512.0, "tenth": 51.2}
+    assert [lab for lab, _ in pt.load_inputs([str(p), str(one)])] == ["a", "b", "one"]
+    out = tmp_path / "fig.png"
+    pt.plot(data, str(out), "t")
+    assert out.stat().st_size > 1000 and out.read_bytes()[:4] == b"\x89PNG"
+
+
+def test_a_wrong_key_lists_the_results_there(pt, tmp_path):
+    p = tmp_path / "raw.json"
+    p.write_text(json.dumps({"a": _res([1.0]), "b": _res([2.0])}))
+    with pytest.raises(SystemExit, match="no result 'c'; valid: a, b"):
+        pt.load_inputs([f"{p}:c"])
+    q = tmp_path / "other.json"
+    q.write_text(json.dumps({"x": 1}))
+    with pytest.raises(SystemExit, match="neither a tuning.py result"):
+        pt.load_inputs([str(q)])
