@@ -62,11 +62,10 @@ def curves(inputs: list[tuple[str, dict]]) -> dict:
     CMA-ES)."""
     out, target = {}, None
     for label, res in inputs:
-        W = int(res["worlds"])
         for m, rec in res["methods"].items():
             if not rec.get("losses"):
                 continue
-            x = np.asarray(rec["evaluations"], float) * W
+            x = np.asarray(rec["evaluations"], float)  # tuning.py counts world-rollouts
             y = np.minimum.accumulate(np.asarray(rec["losses"], float))
             if m in BASELINES:
                 if m in out:
@@ -106,7 +105,7 @@ def plot(data: dict, path: str, title: str | None = None) -> None:
     if title:
         ax.set_title(title)
     ax.grid(True, which="both", alpha=0.25)
-    ax.legend(fontsize=7, loc="upper right")
+    ax.legend(fontsize=7, loc="lower left")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)

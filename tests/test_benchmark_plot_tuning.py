@@ -13,10 +13,14 @@ def pt():
 
 
 def _res(grad_losses, worlds=8):
+    """A tuning.py result: its evaluations count world-rollouts (a gradient step is one batch
+    of ``worlds``, a generation ``population`` batches)."""
     return {"worlds": worlds, "methods": {
-        "gradient": {"losses": grad_losses, "evaluations": list(range(1, len(grad_losses) + 1))},
-        "cma_es": {"losses": [50.0, 20.0, 30.0, 10.0, 12.0], "evaluations": [16, 32, 48, 64, 80]},
-        "random_search": {"losses": [60.0, 40.0], "evaluations": [16, 32]}}}
+        "gradient": {"losses": grad_losses,
+                     "evaluations": [worlds * (i + 1) for i in range(len(grad_losses))]},
+        "cma_es": {"losses": [50.0, 20.0, 30.0, 10.0, 12.0],
+                   "evaluations": [128, 256, 384, 512, 640]},
+        "random_search": {"losses": [60.0, 40.0], "evaluations": [128, 256]}}}
 
 
 def test_curves_are_best_so_far_against_world_rollouts_with_the_target(pt, tmp_path):
@@ -30,10 +34,10 @@ def test_curves_are_best_so_far_against_world_rollouts_with_the_target(pt, tmp_p
     data = pt.curves(inputs)
     c = data["curves"]
     assert list(c) == ["first", "cma_es", "random_search", "b", "one run"]  # baselines once
-    np.testing.assert_array_equal(c["first"][0], [8.0, 16.0, 24.0, 32.0])  # x 8 worlds
+    np.testing.assert_array_equal(c["first"][0], [8.0, 16.0, 24.0, 32.0])
     np.testing.assert_array_equal(c["first"][1], [90.0, 30.0, 30.0, 8.0])
     np.testing.assert_array_equal(c["cma_es"][1], [50.0, 20.0, 20.0, 10.0, 10.0])
-    # CMA-ES first reaches its best (10) after 4 generations of 16 evaluations of 8 worlds
+    # CMA-ES first reaches its best (10) after 4 generations of 16 batches of 8 worlds
     assert data["target"] == {"loss": 10.0, "rollouts": 512.0, "tenth": 51.2}
     assert [lab for lab, _ in pt.load_inputs([str(p), str(one)])] == ["a", "b", "one"]
     out = tmp_path / "fig.png"
