@@ -65,7 +65,8 @@ def _gradient_from_run(run_dir, task, s, W, held) -> dict:
     for k in ("worlds", "duration", "start_scale", "seed", "loss", "params", "learning_rate",
               "learning_rate_end", "clip", "backtrack", "backtrack_tolerance", "backtrack_diverged",
               "backtrack_growth",
-              "world_clip", "diverged_loss", "resample", "smoothing", "gradient_horizon"):
+              "world_clip", "diverged_loss", "resample", "smoothing", "gradient_horizon",
+              "gradient_horizon_until", "optimizer"):
         there = rs.get(k, TUNE_DEFAULTS.get(k))  # a key newer than the run: its default
         if k in s and json.dumps(there, sort_keys=True, default=str) != json.dumps(
                 s[k], sort_keys=True, default=str):
@@ -86,7 +87,8 @@ def _gradient_from_run(run_dir, task, s, W, held) -> dict:
 #: clip of its batch mean, smoothing and damping; the loss values the baselines score are the
 #: same under any of them): a gradient-free method of a results file whose overrides differ
 #: from this run's in these only is still reused (``--reuse``)
-GRADIENT_ONLY = ("tune.smoothing", "tune.gradient_horizon", "tune.learning_rate",
+GRADIENT_ONLY = ("tune.smoothing", "tune.gradient_horizon", "tune.gradient_horizon_until",
+                 "tune.optimizer", "tune.learning_rate",
                  "tune.learning_rate_end", "tune.clip",
                  "tune.backtrack", "tune.backtrack_tolerance", "tune.backtrack_diverged",
                  "tune.backtrack_growth",
@@ -159,12 +161,13 @@ def _gradient_record(h, W, s, wall, best_iteration, heldout, params) -> dict:
         "first_step_s (compile)": steps[0] if steps else None,
         "step_s_median": float(np.median(steps[1:])) if len(steps) > 1 else None,
         "nonfinite_grad_iterations": int(sum(x["nonfinite_grad_entries"] > 0 for x in h)),
-        "learning_rate": float(s["learning_rate"]),
+        "learning_rate": float(s["learning_rate"]), "optimizer": s.get("optimizer", "adam"),
         "learning_rate_end": s.get("learning_rate_end"), "backtrack": s["backtrack"],
         "backtrack_growth": s.get("backtrack_growth"),
         "rejected_steps": int(sum(x.get("rejected", 0) for x in h)),
         "step_scales": [x.get("step_scale", 1.0) for x in h],
         "smoothing": s.get("smoothing"), "gradient_horizon": s.get("gradient_horizon"),
+        "gradient_horizon_until": s.get("gradient_horizon_until"),
         "best_iteration": best_iteration, "heldout_loss": heldout, "params": params}
 
 
@@ -311,10 +314,12 @@ def main(argv=None) -> dict:
     elif "gradient" in todo:
         t0 = time.perf_counter()
         r = run(loss_fn, task.start, spec, iterations=iters, seed=seed,
-                optimizer=default_optimizer(float(s["learning_rate"]), float(s["clip"])),
+                optimizer=default_optimizer(float(s["learning_rate"]), float(s["clip"]),
+                                            s["optimizer"]),
                 progress=not a.no_progress, resample=bool(s["resample"]),
                 smoothing=task.smoothing_schedule(iters),
-                learning_rate_factor=task.learning_rate_factor(iters), **backtrack_args(s))
+                learning_rate_factor=task.learning_rate_factor(iters),
+                gradient_switch=task.gradient_switch(), **backtrack_args(s))
         wall = time.perf_counter() - t0
         best = r.params_best if r.params_best is not None else r.params
         res["methods"]["gradient"] = _gradient_record(

@@ -12,6 +12,7 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 import pytest
 
 from armhand_jax.errors import ConfigError
@@ -496,3 +497,104 @@ def test_a_backtrack_growth_in_a_config_is_checked_and_passed_on():
     for bad in (1.0, 0.9, "2", True, float("inf")):
         with pytest.raises(ConfigError, match="tune.backtrack_growth"):
             tune_settings({"tune": {"backtrack_growth": bad}})
+
+
+def test_gradient_switch_takes_the_second_gradient_from_its_iteration(tmp_path):
+    """``gradient_switch = (n, exact)``: iterations before ``n`` step with the first loss
+    function's gradient, those from ``n`` on with the second's; the values (and so the history's
+    losses where the params agree) come from whichever is in use. With plain SGD the params
+    follow the two gradients by hand, and a run stopped before the switch and resumed after it
+    ends where the uninterrupted one does."""
+
+    def exact(p, key):
+        return (p["a"] - 3.0) ** 2, {}
+
+    def damped(p, key):  # the same value, a tenth of the gradient
+        a = p["a"]
+        v = (a - 3.0) ** 2
+        return 0.1 * v + jax.lax.stop_gradient(0.9 * v), {}
+
+    p0, spec = {"a": jnp.asarray(0.0)}, {"a": "identity"}
+    kw = dict(iterations=5, optimizer=optax.sgd(0.25), progress=False,
+              gradient_switch=(2, exact))
+    res = run(damped, p0, spec, **kw)
+    assert [h["exact_gradient"] for h in res.history] == [0, 0, 1, 1, 1]
+    a = 0.0
+    for i, h in enumerate(res.history):
+        assert h["loss"] == pytest.approx((a - 3.0) ** 2, rel=1e-6)
+        g = 2.0 * (a - 3.0) * (1.0 if i >= 2 else 0.1)
+        assert h["grad_norm"] == pytest.approx(abs(g), rel=1e-6)
+        a -= 0.25 * g
+    assert float(res.params["a"]) == pytest.approx(a, rel=1e-6)
+    never = run(damped, p0, spec, **{**kw, "gradient_switch": None})
+    assert "exact_gradient" not in never.history[0]
+    assert abs(float(never.params["a"]) - 3.0) > abs(float(res.params["a"]) - 3.0)
+    kw2 = dict(kw, out_dir=str(tmp_path), checkpoint_every=1)
+    run(damped, p0, spec, stop_after=1, **kw2)
+    again = run(damped, p0, spec, resume=True, **kw2)
+    assert again.resumed_from == 1
+    np.testing.assert_array_equal(again.params["a"], res.params["a"])
+    for bad in (-1, 1.5, True):
+        with pytest.raises(ConfigError, match="gradient_horizon_until"):
+            run(damped, p0, spec, iterations=1, progress=False, gradient_switch=(bad, exact))
+
+
+def test_a_gradient_horizon_until_in_a_config_is_checked_and_gives_the_exact_loss(monkeypatch):
+    from armhand_jax.config import load_config
+    from armhand_jax.tune.task import TuneTask, build, tune_settings
+
+    assert tune_settings({})["gradient_horizon_until"] is None
+    for tune, match in (({"gradient_horizon_until": 3}, "needs tune.gradient_horizon"),
+                        ({"gradient_horizon": 0.02, "gradient_horizon_until": -1}, ">= 0"),
+                        ({"gradient_horizon": 0.02, "gradient_horizon_until": 2.5}, ">= 0"),
+                        ({"gradient_horizon": 0.02, "gradient_horizon_until": True}, ">= 0")):
+        with pytest.raises(ConfigError, match="tune.gradient_horizon_until: .*" + match):
+            tune_settings({"tune": tune})
+    cfg = "configs/ch4_regrasp.yaml"
+    assert build(load_config(cfg, ["tune.worlds=2", "tune.gradient_horizon=0.02"])
+                 ).gradient_switch() is None
+    task = build(load_config(cfg, ["tune.worlds=2", "tune.gradient_horizon=0.02",
+                                   "tune.gradient_horizon_until=4"]))
+    decays = []
+    monkeypatch.setattr(TuneTask, "loss_fn",
+                        lambda self, mesh=None: decays.append(self.engine.cfg.gradient_decay)
+                        or "loss")
+    n, fn = task.gradient_switch()
+    assert (n, fn, decays) == (4, "loss", [1.0])
+    assert task.engine.cfg.gradient_decay < 1.0  # the task itself stays damped
+
+
+def test_the_normalized_optimizer_steps_a_fixed_length_along_the_gradient():
+    """``tune.optimizer: normalized``: every step is ``learning_rate`` long (global norm over
+    the leaves) and points along the negative gradient; a zero gradient makes no step."""
+    from armhand_jax.tune.loop import default_optimizer as make
+    from armhand_jax.tune.task import tune_settings
+
+    opt = make(0.3, kind="normalized")
+    p = {"a": jnp.array([1.0, -2.0]), "b": jnp.array(0.5)}
+    g = {"a": jnp.array([3.0, 0.0]), "b": jnp.array(-4.0)}
+    state = opt.init(p)
+    u, state = opt.update(g, state, p)
+    np.testing.assert_allclose(u["a"], [-0.3 * 3 / 5, 0.0], rtol=1e-6)
+    np.testing.assert_allclose(u["b"], 0.3 * 4 / 5, rtol=1e-6)
+    huge = jax.tree.map(lambda x: 1e25 * x, g)  # the norm of these overflows a plain sum
+    u2, _ = opt.update(huge, state, p)
+    np.testing.assert_allclose(u2["a"], u["a"], rtol=1e-5)
+    z, _ = opt.update(jax.tree.map(jnp.zeros_like, g), state, p)
+    assert all(float(jnp.max(jnp.abs(x))) == 0.0 for x in jax.tree.leaves(z))
+
+    def loss_fn(q, key):
+        return jnp.sum((q["a"] - 3.0) ** 2), {}
+
+    res = run(loss_fn, {"a": jnp.array([0.0, 0.0])}, {"a": "identity"}, iterations=4,
+              optimizer=make(0.5, kind="normalized"), progress=False)
+    a = np.array([0.0, 0.0])
+    for h in res.history:
+        assert h["loss"] == pytest.approx(float(np.sum((a - 3.0) ** 2)), rel=1e-6)
+        a = a + 0.5 * np.array([1.0, 1.0]) / np.sqrt(2.0)
+    assert tune_settings({})["optimizer"] == "adam"
+    assert tune_settings({"tune": {"optimizer": "normalized"}})["optimizer"] == "normalized"
+    with pytest.raises(ConfigError, match="tune.optimizer: expected one of adam, normalized"):
+        tune_settings({"tune": {"optimizer": "sgd"}})
+    with pytest.raises(ConfigError, match="tune.optimizer"):
+        make(0.1, kind="lbfgs")

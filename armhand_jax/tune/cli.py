@@ -109,11 +109,13 @@ def _tune(args) -> int:
     spec = {k: "identity" for k in task.start}
     res = run(task.loss_fn(mesh=mesh), task.start, spec, iterations=int(s["iterations"]),
               seed=int(s["seed"]),
-              optimizer=default_optimizer(float(s["learning_rate"]), float(s["clip"])),
+              optimizer=default_optimizer(float(s["learning_rate"]), float(s["clip"]),
+                                          s["optimizer"]),
               out_dir=out, checkpoint_every=int(s["checkpoint_every"]), resume=args.resume,
               progress=not args.no_progress, temperature=task.schedule(),
               smoothing=task.smoothing_schedule(),
               learning_rate_factor=task.learning_rate_factor(),
+              gradient_switch=task.gradient_switch(mesh=mesh),
               resample=bool(s["resample"]), **backtrack_args(s))
     wall = time.perf_counter() - t0
     with open(os.path.join(out, "params.json")) as f:

@@ -41,7 +41,12 @@ optimises the unconstrained leaves of :mod:`armhand_jax.tune.transforms`:
   so this is the learning-rate schedule ``f_i`` times the optimizer's rate (without
   backtracking the same steps as ``optax.adam(schedule)``: the moments do not depend on the
   rate). A function of the iteration alone, it resumes with the run; a retaken step takes it
-  on top of its ``step_scale``.
+  on top of its ``step_scale``;
+- with ``gradient_switch = (n, loss_fn_exact)`` (``tune.gradient_horizon_until``) the
+  value-and-gradient of ``loss_fn_exact`` (the same loss values, another gradient: the exact one
+  where ``loss_fn`` damps it) is taken from iteration ``n`` on; a step retaken after a
+  rejection uses the gradient stored with the best params, of whichever function evaluated
+  them. A function of the iteration alone, it resumes with the run.
 """
 
 from __future__ import annotations
@@ -103,10 +108,9 @@ def tree_norm(tree: Any, per_world: bool = False) -> jax.Array:
     return norm if per_world else norm[0]
 
 
-def clip_by_global_norm(max_norm: float) -> optax.GradientTransformation:
-    """``optax.clip_by_global_norm`` with the overflow-safe :func:`tree_norm`: updates whose
-    global norm exceeds ``max_norm`` are scaled to it (the same state, an ``EmptyState``, and
-    the same arithmetic wherever the plain norm is finite)."""
+def _stateless(fn) -> optax.GradientTransformation:
+    """A transformation without state (an ``EmptyState``) that maps updates to ``fn(updates,
+    tree_norm(updates))``."""
 
     def init(params):
         del params
@@ -114,19 +118,51 @@ def clip_by_global_norm(max_norm: float) -> optax.GradientTransformation:
 
     def update(updates, state, params=None):
         del params
-        g = tree_norm(updates)
-        trigger = g < max_norm
-        return jax.tree.map(
-            lambda t: jnp.where(trigger, t, (t / g.astype(t.dtype)) * max_norm), updates), state
+        return fn(updates, tree_norm(updates)), state
 
     return optax.GradientTransformation(init, update)
 
 
-def default_optimizer(learning_rate: float = 0.05,
-                      clip: float = 1.0) -> optax.GradientTransformation:
-    """Adam on the unconstrained leaves with global-norm gradient clipping
-    (:func:`clip_by_global_norm`, overflow-safe)."""
-    return optax.chain(clip_by_global_norm(clip), optax.adam(learning_rate))
+def clip_by_global_norm(max_norm: float) -> optax.GradientTransformation:
+    """``optax.clip_by_global_norm`` with the overflow-safe :func:`tree_norm`: updates whose
+    global norm exceeds ``max_norm`` are scaled to it (the same state, an ``EmptyState``, and
+    the same arithmetic wherever the plain norm is finite)."""
+
+    def clip(updates, g):
+        trigger = g < max_norm
+        return jax.tree.map(
+            lambda t: jnp.where(trigger, t, (t / g.astype(t.dtype)) * max_norm), updates)
+
+    return _stateless(clip)
+
+
+def normalize_by_global_norm() -> optax.GradientTransformation:
+    """Updates scaled to unit global norm (:func:`tree_norm`, overflow-safe); a zero update
+    stays zero."""
+
+    def normalize(updates, g):
+        s = jnp.where(g > 0, 1.0 / jnp.where(g > 0, g, 1.0), 0.0)
+        return jax.tree.map(lambda t: t * s.astype(t.dtype), updates)
+
+    return _stateless(normalize)
+
+
+#: the optimizers of ``tune.optimizer`` (:func:`default_optimizer`)
+OPTIMIZERS = ("adam", "normalized")
+
+
+def default_optimizer(learning_rate: float = 0.05, clip: float = 1.0,
+                      kind: str = "adam") -> optax.GradientTransformation:
+    """``kind`` ``"adam"``: adam on the unconstrained leaves with global-norm gradient clipping
+    (:func:`clip_by_global_norm`, overflow-safe). ``"normalized"``: steepest descent of fixed
+    length, each step ``learning_rate`` times the gradient scaled to unit global norm
+    (:func:`normalize_by_global_norm`; no moments, so a step retaken after a rejection follows
+    the gradient at the best params, and ``clip`` is not used)."""
+    if kind == "adam":
+        return optax.chain(clip_by_global_norm(clip), optax.adam(learning_rate))
+    if kind == "normalized":
+        return optax.chain(normalize_by_global_norm(), optax.sgd(learning_rate))
+    raise ConfigError(f"tune.optimizer: {kind!r} is not one of {', '.join(OPTIMIZERS)}")
 
 
 def peak_memory_bytes() -> int | None:
@@ -187,6 +223,7 @@ def run(
     resample: bool = True,
     smoothing: Callable[[int], float] | None = None,
     learning_rate_factor: Callable[[int], float] | None = None,
+    gradient_switch: tuple[int, Callable] | None = None,
 ) -> TuneResult:
     """Tune ``params0`` for ``iterations`` steps of ``optimizer`` (default adam + clipping).
 
@@ -217,6 +254,10 @@ def run(
       learning_rate_factor: a schedule ``i -> f_i`` multiplying iteration ``i``'s update (the
         learning rate of the optimizer times ``f_i``; ``tune.learning_rate_end``, see
         :meth:`armhand_jax.tune.task.TuneTask.learning_rate_factor`); recorded in the history.
+      gradient_switch: ``(n, loss_fn_exact)``: from iteration ``n`` on the gradient is that of
+        ``loss_fn_exact`` (same signature and values as ``loss_fn``;
+        :meth:`armhand_jax.tune.task.TuneTask.gradient_switch`); the history records
+        ``exact_gradient`` (0 or 1) for each iteration.
     """
     if iterations < 0:
         raise ConfigError(f"tune.iterations must be >= 0, got {iterations}")
@@ -231,6 +272,11 @@ def run(
                           f"{backtrack_diverged}")
     if backtrack_growth is not None and not backtrack_growth > 1.0:
         raise ConfigError(f"tune.backtrack_growth must be > 1 or null, got {backtrack_growth}")
+    if gradient_switch is not None and (isinstance(gradient_switch[0], bool)
+                                        or int(gradient_switch[0]) != gradient_switch[0]
+                                        or gradient_switch[0] < 0):
+        raise ConfigError(f"tune.gradient_horizon_until must be an iteration >= 0, got "
+                          f"{gradient_switch[0]!r}")
     opt = optimizer or default_optimizer()
     # strongly typed leaves: an update returns strong arrays, and a weakly typed start (a leaf
     # made from a Python float) would make the second iteration compile the gradient again
@@ -268,12 +314,19 @@ def run(
         step_scale = float(ck.get("step_scale", 1.0))
         best_diverged = ck.get("best_diverged")
 
-    def objective(raw_p, key, T, sm):
-        args = () if temperature is None else (T,)
-        kw = {} if smoothing is None else {"smoothing": sm}
-        return loss_fn(constrain(raw_p, transform_spec), key, *args, **kw)
+    def objective_of(fn):
+        def objective(raw_p, key, T, sm):
+            args = () if temperature is None else (T,)
+            kw = {} if smoothing is None else {"smoothing": sm}
+            return fn(constrain(raw_p, transform_spec), key, *args, **kw)
+        return objective
 
-    grad_fn = jax.jit(jax.value_and_grad(objective, has_aux=True))
+    grad_fn = jax.jit(jax.value_and_grad(objective_of(loss_fn), has_aux=True))
+    switch_at, grad_fn_exact = None, None
+    if gradient_switch is not None:  # compiled when first used
+        switch_at = int(gradient_switch[0])
+        grad_fn_exact = jax.jit(jax.value_and_grad(objective_of(gradient_switch[1]),
+                                                   has_aux=True))
 
     def clean(grads):
         finite = jax.tree.map(jnp.isfinite, grads)
@@ -323,7 +376,8 @@ def run(
         sigma = 0.0 if smoothing is None else float(smoothing(it))
         sm = (jnp.asarray(sigma), jnp.asarray(it, jnp.uint32))
         lr_f = 1.0 if learning_rate_factor is None else float(learning_rate_factor(it))
-        (loss, aux), grads = grad_fn(raw, key, jnp.asarray(T), sm)
+        exact = switch_at is not None and it >= switch_at
+        (loss, aux), grads = (grad_fn_exact if exact else grad_fn)(raw, key, jnp.asarray(T), sm)
         lv = float(loss)
         n_div = float(aux["diverged"]) if "diverged" in aux else None
         more_diverged = (backtrack_diverged is not None and n_div is not None
@@ -356,6 +410,8 @@ def run(
             rec["smoothing_sigma"] = sigma
         if learning_rate_factor is not None:
             rec["learning_rate_factor"] = lr_f
+        if switch_at is not None:
+            rec["exact_gradient"] = int(exact)
         peak = peak_memory_bytes()
         if peak is not None:  # the process's device-memory high-water mark so far
             rec["peak_memory_bytes"] = peak

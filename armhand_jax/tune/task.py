@@ -10,6 +10,8 @@ The ``tune`` section of a config (all keys optional; defaults in :data:`TUNE_DEF
       duration: 0.5           # s of closed loop per rollout
       iterations: 50
       learning_rate: 0.05     # adam on the controller's unconstrained params (log gains)
+      optimizer: adam         # or normalized: steps of learning_rate along the gradient
+                              # scaled to unit norm (tune.loop.default_optimizer)
       learning_rate_end: null # > 0: the rate decays geometrically from learning_rate at the
                               # first iteration to this at the last (null: constant)
       clip: 1.0               # global-norm gradient clipping
@@ -37,6 +39,8 @@ The ``tune`` section of a config (all keys optional; defaults in :data:`TUNE_DEF
       gradient_horizon: null  # s > 0: temporal gradient decay, the backpropagated sensitivity
                               # to the carried state damped by exp(-period / horizon) per
                               # control period (SimConfig.gradient_decay); values unchanged
+      gradient_horizon_until: null  # n >= 0: the damped gradient for the first n iterations
+                              # only, the exact one from iteration n on (null: damped throughout)
       loss:                   # per-world loss = sum of weight * term (each term is 1 at its scale)
         position: {weight: 1.0, scale: 1.0e-3}    # mean |p_od - p_o|^2 / scale^2   (m);
                                                   # axes: [1] counts only those world axes
@@ -142,6 +146,7 @@ TUNE_DEFAULTS: dict = {
     "iterations": 50,
     "learning_rate": 0.05,
     "learning_rate_end": None,  # the rate at the last iteration, geometric decay (null: constant)
+    "optimizer": "adam",      # or "normalized" (tune.loop.default_optimizer)
     "clip": 1.0,
     "backtrack": 0.5,         # reject a failed step, retake it this much shorter (null: never)
     "backtrack_tolerance": 1.0,  # a loss over (1 + this) x the best is a failed step
@@ -155,6 +160,7 @@ TUNE_DEFAULTS: dict = {
     "temperature": None,      # {start, end, schedule}: anneal relaxed switching (tune.anneal)
     "smoothing": None,        # {start, end, schedule}: sigma of the gradient's perturbation
     "gradient_horizon": None,  # s: e-folding time of the backpropagated state sensitivity
+    "gradient_horizon_until": None,  # the iteration from which the gradient is exact again
     "loss": {
         "position": {"weight": 1.0, "scale": 1e-3},
         "orientation": {"weight": 1.0, "scale": 1e-2},
@@ -325,6 +331,20 @@ def tune_settings(cfg) -> dict:
         if v is not None and (isinstance(v, bool) or not isinstance(v, int | float)
                               or not math.isfinite(v) or not v > 0):
             raise ConfigError(f"tune.{k}: expected {what} or null, got {v!r}")
+    from armhand_jax.tune.loop import OPTIMIZERS
+
+    if out["optimizer"] not in OPTIMIZERS:
+        raise ConfigError(f"tune.optimizer: expected one of {', '.join(OPTIMIZERS)}, got "
+                          f"{out['optimizer']!r}")
+    gu = out["gradient_horizon_until"]
+    if gu is not None:
+        if isinstance(gu, bool) or not isinstance(gu, int) or gu < 0:
+            raise ConfigError(f"tune.gradient_horizon_until: expected an iteration count >= 0 "
+                              f"(the first iteration with the exact gradient) or null, got "
+                              f"{gu!r}")
+        if out["gradient_horizon"] is None:
+            raise ConfigError("tune.gradient_horizon_until: needs tune.gradient_horizon (the "
+                              "damping it ends)")
     if out["smoothing"] is not None:  # checked here, so that a bad section fails at build
         from armhand_jax.tune.anneal import schedule_from_settings
 
@@ -584,6 +604,20 @@ class TuneTask:
 
         n = int(self.settings["iterations"] if iterations is None else iterations)
         return schedule_from_settings(self.settings["smoothing"], n, "tune.smoothing")
+
+    def gradient_switch(self, mesh=None):
+        """``(n, exact loss_fn)`` for the ``gradient_switch`` of
+        :func:`armhand_jax.tune.loop.run` where ``tune.gradient_horizon_until`` is ``n``: the
+        same loss (:meth:`loss_fn`, the same values bit for bit) with the exact gradient, the
+        engine's ``gradient_decay`` back at 1, to be used from iteration ``n`` on. None where
+        the key is null (the damped gradient, if any, throughout)."""
+        n = self.settings.get("gradient_horizon_until")
+        if n is None:
+            return None
+        eng = self.setup.engine
+        exact = dataclasses.replace(eng, cfg=dataclasses.replace(eng.cfg, gradient_decay=1.0))
+        task = dataclasses.replace(self, setup=dataclasses.replace(self.setup, engine=exact))
+        return int(n), task.loss_fn(mesh=mesh)
 
     def learning_rate_factor(self, iterations: int | None = None):
         """:func:`learning_rate_factor` of this task's settings over ``iterations`` (default
