@@ -18,7 +18,11 @@ export JAX_COMPILATION_CACHE_DIR=${JAX_CACHE:-/tmp/armhand_jax_cache}
 # schedule such as "{start: 0.3, end: 0.0, schedule: linear}"; folder _sm); TUNE_HORIZON for
 # tune.gradient_horizon (s; folder _gh<value>); TUNE_LR and TUNE_LR_END for tune.learning_rate
 # and tune.learning_rate_end (the geometric decay's last rate; folders _lr<value>,
-# _lre<value>); TUNE_GROWTH for tune.backtrack_growth (folder _bg<value>); CMP_REUSE: a
+# _lre<value>); TUNE_GROWTH for tune.backtrack_growth (folder _bg<value>); TUNE_HORIZON_UNTIL
+# for tune.gradient_horizon_until (the exact gradient from that iteration; folder _ghu<value>);
+# SIM_ITERATIONS for sim.iterations, the contact solver's iterations (folder _it<value>);
+# TUNE_OPTIMIZER for tune.optimizer (adam or normalized; folder _opt<value>);
+# CMP_REUSE: a
 # tuning.py results file whose CMA-ES and random search compare_tuned takes instead of
 # running them (benchmarks/tuning.py --reuse); CMP_METHODS: compare_tuned's --methods
 wc=(); [ -n "${TUNE_WORLD_CLIP:-}" ] && wc=(--set "tune.world_clip=$TUNE_WORLD_CLIP")
@@ -27,8 +31,12 @@ wc=(); [ -n "${TUNE_WORLD_CLIP:-}" ] && wc=(--set "tune.world_clip=$TUNE_WORLD_C
 [ -n "${TUNE_HORIZON:-}" ] && wc+=(--set "tune.gradient_horizon=$TUNE_HORIZON")
 [ -n "${TUNE_LR_END:-}" ] && wc+=(--set "tune.learning_rate_end=$TUNE_LR_END")
 [ -n "${TUNE_GROWTH:-}" ] && wc+=(--set "tune.backtrack_growth=$TUNE_GROWTH")
+[ -n "${TUNE_HORIZON_UNTIL:-}" ] && wc+=(--set "tune.gradient_horizon_until=$TUNE_HORIZON_UNTIL")
+[ -n "${SIM_ITERATIONS:-}" ] && wc+=(--set "sim.iterations=$SIM_ITERATIONS")
+[ -n "${TUNE_OPTIMIZER:-}" ] && wc+=(--set "tune.optimizer=$TUNE_OPTIMIZER")
 wcdir=${TUNE_WORLD_CLIP:+_wc$TUNE_WORLD_CLIP}${TUNE_RESAMPLE:+_rs$TUNE_RESAMPLE}${TUNE_SMOOTHING:+_sm}
 wcdir=$wcdir${TUNE_HORIZON:+_gh$TUNE_HORIZON}${TUNE_LR:+_lr$TUNE_LR}${TUNE_LR_END:+_lre$TUNE_LR_END}${TUNE_GROWTH:+_bg$TUNE_GROWTH}
+wcdir=$wcdir${TUNE_HORIZON_UNTIL:+_ghu$TUNE_HORIZON_UNTIL}${SIM_ITERATIONS:+_it$SIM_ITERATIONS}${TUNE_OPTIMIZER:+_opt$TUNE_OPTIMIZER}
 reuse=(); [ -n "${CMP_REUSE:-}" ] && reuse=(--reuse "$CMP_REUSE")
 steps=("$@")
 [ ${#steps[@]} -eq 0 ] && steps=(planar tune_ch4 ch5 tune_ch4_x5 compare_ch4)
@@ -96,7 +104,7 @@ for s in "${steps[@]}"; do
         JAX_DEFAULT_MATMUL_PRECISION=${TUNE_PRECISION:-highest} \
         timeout 120 python3 -m armhand_jax.cli validate configs/ch4_regrasp.yaml \
           --params "$dir/params.json" --worlds 8 --duration "${TUNE_DURATION:-0.1}" \
-          --engine "${VALIDATE_ENGINE:-mujoco}" \
+          --engine "${VALIDATE_ENGINE:-mujoco}" "${wc[@]}" \
           --out "$dir/validate" 2>&1 | quiet | tail -5
       fi
       mkdir -p "$OUT/$(basename "$dir")" && cp -r "$dir"/. "$OUT/$(basename "$dir")"/ ;;
