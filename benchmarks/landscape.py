@@ -71,9 +71,13 @@ def plot(results, path):
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(6.4, 3.8))
+    # overrides that not every line shares (e.g. sim.iterations) go into the labels
+    common = set.intersection(*(set(r.get("overrides", [])) for r in results))
     for r in results:
         al, lo = np.asarray(r["alphas"]), np.asarray(r["losses"])
-        line, = ax.plot(al, lo, "o-", ms=3, label=f"{r['a']} (a = 0) to {r['b']} (a = 1)")
+        own = [o for o in r.get("overrides", []) if o not in common]
+        line, = ax.plot(al, lo, "o-", ms=3, label=f"{r['a']} (a = 0) to {r['b']} (a = 1)"
+                        + (f", {', '.join(own)}" if own else ""))
         for x in (0.0, 1.0):
             i = int(np.argmin(np.abs(al - x)))
             ax.plot([al[i]], [lo[i]], "s", ms=6, color=line.get_color())
