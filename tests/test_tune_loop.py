@@ -598,3 +598,42 @@ def test_the_normalized_optimizer_steps_a_fixed_length_along_the_gradient():
         tune_settings({"tune": {"optimizer": "sgd"}})
     with pytest.raises(ConfigError, match="tune.optimizer"):
         make(0.1, kind="lbfgs")
+
+
+def test_normalized_momentum_adds_up_agreeing_steps_and_cancels_a_zigzag():
+    """``tune.momentum: beta`` with ``normalized``: the step is ``lr * t_n`` with ``t_n = u_n +
+    beta t_{n-1}`` on the unit gradients; the same gradient every step gives lengths ``lr (1 +
+    beta + ... + beta^n)``, a component that flips sign every step shrinks to ``lr (1 - beta +
+    beta^2 ...)``. Only with ``normalized``; beta must be in [0, 1)."""
+    from armhand_jax.tune.loop import default_optimizer as make
+    from armhand_jax.tune.task import tune_settings
+
+    beta, lr = 0.5, 0.2
+    opt = make(lr, kind="normalized", momentum=beta)
+    p = {"a": jnp.zeros(2)}
+    state = opt.init(p)
+    along, across = [], []
+    for n in range(6):  # a valley along x0 (always +), the gradient zigzags in x1
+        g = {"a": jnp.array([3.0, 4.0 * (-1.0) ** n])}
+        u, state = opt.update(g, state, p)
+        along.append(-float(u["a"][0]))
+        across.append(-float(u["a"][1]))
+    t_along = t_across = 0.0
+    for n in range(6):
+        t_along = 0.6 + beta * t_along
+        t_across = 0.8 * (-1.0) ** n + beta * t_across
+        assert along[n] == pytest.approx(lr * t_along, rel=1e-5)
+        assert across[n] == pytest.approx(lr * t_across, rel=1e-5)
+    assert along[-1] > 1.9 * along[0] and abs(across[-1]) < 0.7 * abs(across[0])
+    u0, _ = make(lr, kind="normalized", momentum=0.0).update(
+        {"a": jnp.array([3.0, 4.0])}, make(lr, kind="normalized").init(p), p)
+    np.testing.assert_allclose(u0["a"], [-lr * 0.6, -lr * 0.8], rtol=1e-6)
+    assert tune_settings({})["momentum"] is None
+    assert tune_settings({"tune": {"optimizer": "normalized", "momentum": 0.9}})["momentum"] == 0.9
+    with pytest.raises(ConfigError, match="tune.momentum: only with tune.optimizer normalized"):
+        tune_settings({"tune": {"momentum": 0.9}})
+    for bad in (1.0, -0.1, True, "0.5"):
+        with pytest.raises(ConfigError, match=r"tune.momentum: expected a factor in \[0, 1\)"):
+            tune_settings({"tune": {"optimizer": "normalized", "momentum": bad}})
+    with pytest.raises(ConfigError, match="tune.momentum"):
+        make(lr, kind="adam", momentum=0.5)

@@ -110,7 +110,7 @@ def _tune(args) -> int:
     res = run(task.loss_fn(mesh=mesh), task.start, spec, iterations=int(s["iterations"]),
               seed=int(s["seed"]),
               optimizer=default_optimizer(float(s["learning_rate"]), float(s["clip"]),
-                                          s["optimizer"]),
+                                          s["optimizer"], s.get("momentum")),
               out_dir=out, checkpoint_every=int(s["checkpoint_every"]), resume=args.resume,
               progress=not args.no_progress, temperature=task.schedule(),
               smoothing=task.smoothing_schedule(),

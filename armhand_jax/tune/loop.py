@@ -152,16 +152,29 @@ OPTIMIZERS = ("adam", "normalized")
 
 
 def default_optimizer(learning_rate: float = 0.05, clip: float = 1.0,
-                      kind: str = "adam") -> optax.GradientTransformation:
+                      kind: str = "adam", momentum: float | None = None
+                      ) -> optax.GradientTransformation:
     """``kind`` ``"adam"``: adam on the unconstrained leaves with global-norm gradient clipping
     (:func:`clip_by_global_norm`, overflow-safe). ``"normalized"``: steepest descent of fixed
     length, each step ``learning_rate`` times the gradient scaled to unit global norm
     (:func:`normalize_by_global_norm`; no moments, so a step retaken after a rejection follows
-    the gradient at the best params, and ``clip`` is not used)."""
+    the gradient at the best params, and ``clip`` is not used). ``momentum`` ``beta`` (only
+    with ``"normalized"``): heavy-ball steps ``learning_rate * t_n``, ``t_n = u_n + beta
+    t_{n-1}`` on the unit-norm gradients ``u_n``: along a valley whose floor falls gently the
+    components that agree from step to step add up (to ``1 / (1 - beta)`` times the step),
+    those that zigzag across it cancel. A retaken step restarts from the best params'
+    trace."""
+    if momentum is not None:
+        if kind != "normalized":
+            raise ConfigError(f"tune.momentum: only with tune.optimizer normalized, not {kind!r}")
+        if isinstance(momentum, bool) or not 0.0 <= momentum < 1.0:
+            raise ConfigError(f"tune.momentum: expected a factor in [0, 1) or null, got "
+                              f"{momentum!r}")
     if kind == "adam":
         return optax.chain(clip_by_global_norm(clip), optax.adam(learning_rate))
     if kind == "normalized":
-        return optax.chain(normalize_by_global_norm(), optax.sgd(learning_rate))
+        return optax.chain(normalize_by_global_norm(),
+                           optax.sgd(learning_rate, momentum=momentum or None))
     raise ConfigError(f"tune.optimizer: {kind!r} is not one of {', '.join(OPTIMIZERS)}")
 
 

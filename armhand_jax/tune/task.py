@@ -12,6 +12,7 @@ The ``tune`` section of a config (all keys optional; defaults in :data:`TUNE_DEF
       learning_rate: 0.05     # adam on the controller's unconstrained params (log gains)
       optimizer: adam         # or normalized: steps of learning_rate along the gradient
                               # scaled to unit norm (tune.loop.default_optimizer)
+      momentum: null          # with normalized: a heavy-ball factor in [0, 1) on those steps
       learning_rate_end: null # > 0: the rate decays geometrically from learning_rate at the
                               # first iteration to this at the last (null: constant)
       clip: 1.0               # global-norm gradient clipping
@@ -147,6 +148,7 @@ TUNE_DEFAULTS: dict = {
     "learning_rate": 0.05,
     "learning_rate_end": None,  # the rate at the last iteration, geometric decay (null: constant)
     "optimizer": "adam",      # or "normalized" (tune.loop.default_optimizer)
+    "momentum": None,         # with "normalized": heavy-ball factor in [0, 1) (null: none)
     "clip": 1.0,
     "backtrack": 0.5,         # reject a failed step, retake it this much shorter (null: never)
     "backtrack_tolerance": 1.0,  # a loss over (1 + this) x the best is a failed step
@@ -335,6 +337,13 @@ def tune_settings(cfg) -> dict:
 
     if out["optimizer"] not in OPTIMIZERS:
         raise ConfigError(f"tune.optimizer: expected one of {', '.join(OPTIMIZERS)}, got "
+                          f"{out['optimizer']!r}")
+    mo = out["momentum"]
+    if mo is not None and (isinstance(mo, bool) or not isinstance(mo, int | float)
+                           or not 0.0 <= mo < 1.0):
+        raise ConfigError(f"tune.momentum: expected a factor in [0, 1) or null, got {mo!r}")
+    if mo is not None and out["optimizer"] != "normalized":
+        raise ConfigError(f"tune.momentum: only with tune.optimizer normalized, not "
                           f"{out['optimizer']!r}")
     gu = out["gradient_horizon_until"]
     if gu is not None:
