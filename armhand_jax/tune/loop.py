@@ -151,6 +151,19 @@ def normalize_by_global_norm() -> optax.GradientTransformation:
 OPTIMIZERS = ("adam", "normalized")
 
 
+def check_momentum(momentum, kind: str) -> None:
+    """``tune.momentum``: null, or a factor in [0, 1) with ``tune.optimizer`` normalized;
+    ConfigError otherwise."""
+    if momentum is None:
+        return
+    if (isinstance(momentum, bool) or not isinstance(momentum, int | float)
+            or not 0.0 <= momentum < 1.0):
+        raise ConfigError(f"tune.momentum: expected a factor in [0, 1) or null, got "
+                          f"{momentum!r}")
+    if kind != "normalized":
+        raise ConfigError(f"tune.momentum: only with tune.optimizer normalized, not {kind!r}")
+
+
 def default_optimizer(learning_rate: float = 0.05, clip: float = 1.0,
                       kind: str = "adam", momentum: float | None = None
                       ) -> optax.GradientTransformation:
@@ -164,12 +177,7 @@ def default_optimizer(learning_rate: float = 0.05, clip: float = 1.0,
     components that agree from step to step add up (to ``1 / (1 - beta)`` times the step),
     those that zigzag across it cancel. A retaken step restarts from the best params'
     trace."""
-    if momentum is not None:
-        if kind != "normalized":
-            raise ConfigError(f"tune.momentum: only with tune.optimizer normalized, not {kind!r}")
-        if isinstance(momentum, bool) or not 0.0 <= momentum < 1.0:
-            raise ConfigError(f"tune.momentum: expected a factor in [0, 1) or null, got "
-                              f"{momentum!r}")
+    check_momentum(momentum, kind)
     if kind == "adam":
         return optax.chain(clip_by_global_norm(clip), optax.adam(learning_rate))
     if kind == "normalized":

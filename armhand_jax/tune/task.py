@@ -333,18 +333,12 @@ def tune_settings(cfg) -> dict:
         if v is not None and (isinstance(v, bool) or not isinstance(v, int | float)
                               or not math.isfinite(v) or not v > 0):
             raise ConfigError(f"tune.{k}: expected {what} or null, got {v!r}")
-    from armhand_jax.tune.loop import OPTIMIZERS
+    from armhand_jax.tune.loop import OPTIMIZERS, check_momentum
 
     if out["optimizer"] not in OPTIMIZERS:
         raise ConfigError(f"tune.optimizer: expected one of {', '.join(OPTIMIZERS)}, got "
                           f"{out['optimizer']!r}")
-    mo = out["momentum"]
-    if mo is not None and (isinstance(mo, bool) or not isinstance(mo, int | float)
-                           or not 0.0 <= mo < 1.0):
-        raise ConfigError(f"tune.momentum: expected a factor in [0, 1) or null, got {mo!r}")
-    if mo is not None and out["optimizer"] != "normalized":
-        raise ConfigError(f"tune.momentum: only with tune.optimizer normalized, not "
-                          f"{out['optimizer']!r}")
+    check_momentum(out["momentum"], out["optimizer"])
     gu = out["gradient_horizon_until"]
     if gu is not None:
         if isinstance(gu, bool) or not isinstance(gu, int) or gu < 0:
