@@ -273,9 +273,9 @@ def main(argv=None) -> dict:
     if a.x64:
         jax.config.update("jax_enable_x64", True)
     from armhand_jax.config import load_config
-    from armhand_jax.tune import default_optimizer, run
+    from armhand_jax.tune import run
     from armhand_jax.tune.baselines import optimize
-    from armhand_jax.tune.task import backtrack_args, build, params_to_json
+    from armhand_jax.tune.task import backtrack_args, build, optimizer_from, params_to_json
 
     cfg = load_config(a.config, a.overrides)
     task = build(cfg)
@@ -315,8 +315,7 @@ def main(argv=None) -> dict:
     elif "gradient" in todo:
         t0 = time.perf_counter()
         r = run(loss_fn, task.start, spec, iterations=iters, seed=seed,
-                optimizer=default_optimizer(float(s["learning_rate"]), float(s["clip"]),
-                                            s["optimizer"], s.get("momentum")),
+                optimizer=optimizer_from(s),
                 progress=not a.no_progress, resample=bool(s["resample"]),
                 smoothing=task.smoothing_schedule(iters),
                 learning_rate_factor=task.learning_rate_factor(iters),

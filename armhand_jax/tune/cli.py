@@ -93,8 +93,8 @@ def _tune(args) -> int:
 
     parallel.initialize_distributed()  # several hosts: the usual environment (README)
     mesh = parallel.device_mesh(args.devices)
-    from armhand_jax.tune import default_optimizer, run
-    from armhand_jax.tune.task import backtrack_args, build, params_to_json
+    from armhand_jax.tune import run
+    from armhand_jax.tune.task import backtrack_args, build, optimizer_from, params_to_json
 
     cfg = _load(args)
     out = args.out or os.path.join(str(cfg.output.dir), "tune")
@@ -109,8 +109,7 @@ def _tune(args) -> int:
     spec = {k: "identity" for k in task.start}
     res = run(task.loss_fn(mesh=mesh), task.start, spec, iterations=int(s["iterations"]),
               seed=int(s["seed"]),
-              optimizer=default_optimizer(float(s["learning_rate"]), float(s["clip"]),
-                                          s["optimizer"], s.get("momentum")),
+              optimizer=optimizer_from(s),
               out_dir=out, checkpoint_every=int(s["checkpoint_every"]), resume=args.resume,
               progress=not args.no_progress, temperature=task.schedule(),
               smoothing=task.smoothing_schedule(),

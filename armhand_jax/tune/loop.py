@@ -151,9 +151,12 @@ def normalize_by_global_norm() -> optax.GradientTransformation:
 OPTIMIZERS = ("adam", "normalized")
 
 
-def check_momentum(momentum, kind: str) -> None:
-    """``tune.momentum``: null, or a factor in [0, 1) with ``tune.optimizer`` normalized;
-    ConfigError otherwise."""
+def check_optimizer(kind: str, momentum=None) -> None:
+    """``tune.optimizer`` one of :data:`OPTIMIZERS`; ``tune.momentum`` null, or a factor in
+    [0, 1) with ``normalized``. ConfigError otherwise."""
+    if kind not in OPTIMIZERS:
+        raise ConfigError(f"tune.optimizer: expected one of {', '.join(OPTIMIZERS)}, got "
+                          f"{kind!r}")
     if momentum is None:
         return
     if (isinstance(momentum, bool) or not isinstance(momentum, int | float)
@@ -177,13 +180,11 @@ def default_optimizer(learning_rate: float = 0.05, clip: float = 1.0,
     components that agree from step to step add up (to ``1 / (1 - beta)`` times the step),
     those that zigzag across it cancel. A retaken step restarts from the best params'
     trace."""
-    check_momentum(momentum, kind)
+    check_optimizer(kind, momentum)
     if kind == "adam":
         return optax.chain(clip_by_global_norm(clip), optax.adam(learning_rate))
-    if kind == "normalized":
-        return optax.chain(normalize_by_global_norm(),
-                           optax.sgd(learning_rate, momentum=momentum or None))
-    raise ConfigError(f"tune.optimizer: {kind!r} is not one of {', '.join(OPTIMIZERS)}")
+    return optax.chain(normalize_by_global_norm(),
+                       optax.sgd(learning_rate, momentum=momentum or None))
 
 
 def peak_memory_bytes() -> int | None:

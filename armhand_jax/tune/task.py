@@ -213,6 +213,16 @@ def check_backtrack(name: str, out: Mapping) -> None:
                           f"got {bt!r}")
 
 
+def optimizer_from(settings: Mapping):
+    """:func:`armhand_jax.tune.loop.default_optimizer` of a checked ``tune`` section:
+    ``learning_rate``, ``clip``, ``optimizer`` and ``momentum`` (adam where a section predates
+    the last two)."""
+    from armhand_jax.tune.loop import default_optimizer
+
+    return default_optimizer(float(settings["learning_rate"]), float(settings["clip"]),
+                             settings.get("optimizer", "adam"), settings.get("momentum"))
+
+
 def backtrack_args(settings: Mapping) -> dict:
     """The step-back keywords of :func:`armhand_jax.tune.loop.run` from a checked ``tune`` or
     ``tune_plan`` section: ``backtrack``, ``backtrack_tolerance`` and, where the section has
@@ -333,12 +343,9 @@ def tune_settings(cfg) -> dict:
         if v is not None and (isinstance(v, bool) or not isinstance(v, int | float)
                               or not math.isfinite(v) or not v > 0):
             raise ConfigError(f"tune.{k}: expected {what} or null, got {v!r}")
-    from armhand_jax.tune.loop import OPTIMIZERS, check_momentum
+    from armhand_jax.tune.loop import check_optimizer
 
-    if out["optimizer"] not in OPTIMIZERS:
-        raise ConfigError(f"tune.optimizer: expected one of {', '.join(OPTIMIZERS)}, got "
-                          f"{out['optimizer']!r}")
-    check_momentum(out["momentum"], out["optimizer"])
+    check_optimizer(out["optimizer"], out["momentum"])
     gu = out["gradient_horizon_until"]
     if gu is not None:
         if isinstance(gu, bool) or not isinstance(gu, int) or gu < 0:
