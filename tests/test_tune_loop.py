@@ -637,3 +637,120 @@ def test_normalized_momentum_adds_up_agreeing_steps_and_cancels_a_zigzag():
             tune_settings({"tune": {"optimizer": "normalized", "momentum": bad}})
     with pytest.raises(ConfigError, match="tune.momentum"):
         make(lr, kind="adam", momentum=0.5)
+
+
+def test_preconditioned_steps_follow_the_formula_and_turn_along_a_zigzagging_valley():
+    """``tune.optimizer: preconditioned``: the direction is ``(C + floor I)^-power u_n``
+    scaled to the learning rate, ``C`` the decayed sum of ``y y^T`` over the changes ``y =
+    u_n - u_{n-1}`` of the unit gradient. The first step is the normalised gradient's; where
+    the gradient flips across a valley from step to step the step turns along its floor."""
+    from armhand_jax.tune.loop import default_optimizer as make
+
+    lr, floor, decay, power = 0.2, 0.1, 0.9, 1.0
+    opt = make(lr, kind="preconditioned",
+               precondition={"floor": floor, "decay": decay, "power": power})
+    p = {"a": jnp.zeros(2), "b": jnp.zeros(())}
+    state = opt.init(p)
+    C, u_prev = np.zeros((3, 3)), None
+    along = []
+    for n in range(5):  # the floor along x0 (always +), a zigzag in x1, nothing in b
+        g = {"a": jnp.array([1.0, 6.0 * (-1.0) ** n]), "b": jnp.array(0.0)}
+        step, state = opt.update(g, state, p)
+        v = np.array([1.0, 6.0 * (-1.0) ** n, 0.0])
+        u = v / np.linalg.norm(v)
+        if u_prev is not None:
+            C = decay * C + np.outer(u - u_prev, u - u_prev)
+        u_prev = u
+        lam, Q = np.linalg.eigh(C)
+        d = Q @ ((np.clip(lam, 0, None) + floor) ** -power * (Q.T @ u))
+        want = -lr * d / np.linalg.norm(d)
+        got = np.concatenate([np.asarray(step["a"]), np.asarray(step["b"])[None]])
+        np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-6)
+        assert np.linalg.norm(got) == pytest.approx(lr, rel=1e-5)
+        along.append(abs(got[0]) / lr)
+    assert along[0] == pytest.approx(1 / np.sqrt(37), rel=1e-5)  # the normalised gradient
+    assert along[-1] > 0.9  # after the flips: mostly along the floor (x0)
+    zero, _ = opt.update({"a": jnp.zeros(2), "b": jnp.array(0.0)}, opt.init(p), p)
+    assert all(bool(jnp.all(x == 0)) for x in jax.tree.leaves(zero))
+
+
+def test_preconditioned_descends_a_narrow_valley_that_normalized_steps_zigzag_across():
+    """The loop on ``f = 100 (x0 - x1)^2 + (x0 + x1 - 6)^2 / 10`` (a valley along x0 = x1,
+    its minimum at (3, 3)) from (-1, 1), steps of lr 0.3 with backtracking: the normalised
+    gradient zigzags across the valley's walls, the preconditioned steps go down its floor;
+    both runs resume from a checkpoint to the uninterrupted result."""
+
+    def loss_fn(params, key):
+        del key
+        x0, x1 = params["x"][0], params["x"][1]
+        return 100.0 * (x0 - x1) ** 2 + (x0 + x1 - 6.0) ** 2 / 10.0, {}
+
+    p0 = {"x": jnp.array([-1.0, 1.0])}
+    spec = {"x": "identity"}
+    best = {}
+    for kind in ("normalized", "preconditioned"):
+        r = run(loss_fn, p0, spec, iterations=30, optimizer=default_optimizer(0.3, kind=kind),
+                backtrack=0.5, backtrack_growth=2.0, progress=False)
+        best[kind] = r.best_loss
+    assert best["preconditioned"] < 0.1 * best["normalized"], best
+    assert best["preconditioned"] < 0.05 and best["normalized"] > 0.5, best
+
+
+def test_preconditioned_resumes_to_the_uninterrupted_result(tmp_path):
+    """The preconditioner's state (``C`` and the last unit gradient) checkpoints with the
+    loop: a run stopped after 4 iterations and resumed ends where an uninterrupted one does."""
+
+    def loss_fn(params, key):
+        del key
+        x = params["x"]
+        return 100.0 * (x[0] - x[1]) ** 2 + (x[0] + x[1] - 6.0) ** 2 / 10.0 + x[2] ** 2, {}
+
+    p0 = {"x": jnp.array([-1.0, 1.0, 0.5])}
+    kw = dict(iterations=9, backtrack=0.5, backtrack_growth=2.0, progress=False,
+              checkpoint_every=2)
+    mk = lambda: default_optimizer(0.3, kind="preconditioned", momentum=0.3)  # noqa: E731
+    full = run(loss_fn, p0, {"x": "identity"}, optimizer=mk(), **kw)
+    run(loss_fn, p0, {"x": "identity"}, optimizer=mk(), out_dir=str(tmp_path), stop_after=4,
+        **kw)
+    resumed = run(loss_fn, p0, {"x": "identity"}, optimizer=mk(), out_dir=str(tmp_path),
+                  resume=True, **kw)
+    assert resumed.resumed_from == 4
+    np.testing.assert_array_equal(np.asarray(resumed.params["x"]), np.asarray(full.params["x"]))
+    assert resumed.best_loss == full.best_loss
+
+
+def test_precondition_settings_are_checked_and_named():
+    from armhand_jax.tune.task import tune_settings
+
+    pc = tune_settings({"tune": {"optimizer": "preconditioned"}})["precondition"]
+    assert pc == {"floor": 0.1, "decay": 0.9, "power": 1.0}
+    pc = tune_settings({"tune": {"optimizer": "preconditioned",
+                                 "precondition": {"floor": 0.3, "power": 0.5}}})["precondition"]
+    assert pc == {"floor": 0.3, "decay": 0.9, "power": 0.5}
+    assert tune_settings({})["precondition"] is None
+    with pytest.raises(ConfigError, match="tune.precondition: only with tune.optimizer "
+                                          "preconditioned, not 'normalized'"):
+        tune_settings({"tune": {"optimizer": "normalized", "precondition": {"floor": 0.3}}})
+    with pytest.raises(ConfigError, match="tune.precondition.flor: unknown key; valid keys: "
+                                          "floor, decay, power"):
+        tune_settings({"tune": {"optimizer": "preconditioned", "precondition": {"flor": 1}}})
+    for k, bad in (("decay", 0.0), ("decay", 1.5), ("floor", 0.0), ("power", -1.0),
+                   ("floor", True), ("floor", float("nan"))):
+        with pytest.raises(ConfigError, match=f"tune.precondition.{k}: expected"):
+            tune_settings({"tune": {"optimizer": "preconditioned", "precondition": {k: bad}}})
+    with pytest.raises(ConfigError, match="tune.precondition: expected a mapping"):
+        tune_settings({"tune": {"optimizer": "preconditioned", "precondition": 0.1}})
+    assert tune_settings({"tune": {"optimizer": "preconditioned", "momentum": 0.5}})[
+        "momentum"] == 0.5
+    from armhand_jax.tune.task import optimizer_from
+
+    s = tune_settings({"tune": {"optimizer": "preconditioned", "learning_rate": 0.2,
+                                "precondition": {"floor": 0.5, "power": 0.5}}})
+    opt, p = optimizer_from(s), {"a": jnp.zeros(2)}
+    state = opt.init(p)
+    _, state = opt.update({"a": jnp.array([3.0, 4.0])}, state, p)
+    step, _ = opt.update({"a": jnp.array([3.0, -4.0])}, state, p)
+    y = np.array([0.0, -1.6])  # the change of the unit gradient
+    lam, Q = np.linalg.eigh(np.outer(y, y))
+    d = Q @ ((lam + 0.5) ** -0.5 * (Q.T @ np.array([0.6, -0.8])))
+    np.testing.assert_allclose(np.asarray(step["a"]), -0.2 * d / np.linalg.norm(d), rtol=1e-5)

@@ -147,44 +147,124 @@ def normalize_by_global_norm() -> optax.GradientTransformation:
     return _stateless(normalize)
 
 
+def precondition_by_gradient_changes(floor: float = 0.1, decay: float = 0.9,
+                                     power: float = 1.0) -> optax.GradientTransformation:
+    """Unit-length steps turned away from the directions in which the gradient keeps changing.
+
+    With ``u_n`` the gradient of iteration ``n`` scaled to unit norm (all leaves flattened
+    into one vector of the ``P`` unconstrained params), the state keeps ``u_{n-1}`` and the
+    matrix of its changes ``C_n = decay C_{n-1} + y_n y_n^T``, ``y_n = u_n - u_{n-1}``
+    (``y_0 = 0``). The update is
+
+        ``d_n = (C_n + floor I)^(-power) u_n``, scaled to unit norm (``P``-vector, log-gain
+        units; a zero gradient gives a zero update).
+
+    Across a narrow valley the gradient flips sign from step to step, so ``y`` is large
+    there, ``C`` grows in that direction and the step in it shrinks; along the valley's floor
+    the gradient changes little and the step keeps its share. For steps of a fixed length
+    ``h`` the secant relation ``y ~ h H s`` (``H`` the Hessian) makes ``C`` about ``h^2 H^2``
+    on the directions explored, so ``power = 1/2`` scales like a Newton step and ``power = 1``
+    damps the stiff directions more. ``floor`` (dimensionless: ``|y| <= 2``) bounds the gain
+    of the directions never explored, and the first step is the normalised gradient itself.
+    ``decay`` in (0, 1] forgets old changes (1: none). The state is ``{"C": (P, P), "u":
+    (P,)}``: it checkpoints and resumes with the loop. Follow it with ``optax.sgd(lr)``
+    (:func:`default_optimizer`, ``tune.optimizer: preconditioned``)."""
+    from jax.flatten_util import ravel_pytree
+
+    def init(params):
+        v, _ = ravel_pytree(params)
+        return {"C": jnp.zeros((v.size, v.size), v.dtype), "u": jnp.zeros_like(v)}
+
+    def unit(v):
+        n = jnp.linalg.norm(v)
+        return jnp.where(n > 0, v / jnp.where(n > 0, n, 1.0), 0.0)
+
+    def update(updates, state, params=None):
+        del params
+        v, unravel = ravel_pytree(updates)
+        u = unit(v)
+        seen = jnp.any(state["u"] != 0)  # no change before the first gradient
+        y = jnp.where(seen, u - state["u"], 0.0)
+        C = decay * state["C"] + jnp.outer(y, y)
+        lam, Q = jnp.linalg.eigh(0.5 * (C + C.T))
+        w = (jnp.clip(lam, 0.0) + floor) ** (-power)
+        d = unit(Q @ (w * (Q.T @ u)))
+        return unravel(d.astype(v.dtype)), {"C": C, "u": u}
+
+    return optax.GradientTransformation(init, update)
+
+
 #: the optimizers of ``tune.optimizer`` (:func:`default_optimizer`)
-OPTIMIZERS = ("adam", "normalized")
+OPTIMIZERS = ("adam", "normalized", "preconditioned")
+
+#: ``tune.precondition``'s keys and defaults (:func:`precondition_by_gradient_changes`)
+PRECONDITION_DEFAULTS = {"floor": 0.1, "decay": 0.9, "power": 1.0}
 
 
-def check_optimizer(kind: str, momentum=None) -> None:
+def check_optimizer(kind: str, momentum=None, precondition=None) -> dict | None:
     """``tune.optimizer`` one of :data:`OPTIMIZERS`; ``tune.momentum`` null, or a factor in
-    [0, 1) with ``normalized``. ConfigError otherwise."""
+    [0, 1) with ``normalized`` or ``preconditioned``; ``tune.precondition`` null or a mapping
+    of :data:`PRECONDITION_DEFAULTS`'s keys (``floor`` > 0, ``decay`` in (0, 1], ``power`` >
+    0), with ``preconditioned`` only. ConfigError otherwise. Returns the preconditioner's
+    settings over their defaults (None for the other optimizers)."""
     if kind not in OPTIMIZERS:
         raise ConfigError(f"tune.optimizer: expected one of {', '.join(OPTIMIZERS)}, got "
                           f"{kind!r}")
-    if momentum is None:
-        return
-    if (isinstance(momentum, bool) or not isinstance(momentum, int | float)
-            or not 0.0 <= momentum < 1.0):
-        raise ConfigError(f"tune.momentum: expected a factor in [0, 1) or null, got "
-                          f"{momentum!r}")
-    if kind != "normalized":
-        raise ConfigError(f"tune.momentum: only with tune.optimizer normalized, not {kind!r}")
+    if momentum is not None:
+        if (isinstance(momentum, bool) or not isinstance(momentum, int | float)
+                or not 0.0 <= momentum < 1.0):
+            raise ConfigError(f"tune.momentum: expected a factor in [0, 1) or null, got "
+                              f"{momentum!r}")
+        if kind == "adam":
+            raise ConfigError(f"tune.momentum: only with tune.optimizer normalized or "
+                              f"preconditioned, not {kind!r}")
+    if kind != "preconditioned":
+        if precondition is not None:
+            raise ConfigError(f"tune.precondition: only with tune.optimizer preconditioned, "
+                              f"not {kind!r}")
+        return None
+    if precondition is None:
+        precondition = {}
+    if not isinstance(precondition, dict):
+        raise ConfigError(f"tune.precondition: expected a mapping with keys "
+                          f"{', '.join(PRECONDITION_DEFAULTS)} or null, got {precondition!r}")
+    out = dict(PRECONDITION_DEFAULTS)
+    for k, v in precondition.items():
+        if k not in out:
+            raise ConfigError(f"tune.precondition.{k}: unknown key; valid keys: "
+                              f"{', '.join(PRECONDITION_DEFAULTS)}")
+        ok = not isinstance(v, bool) and isinstance(v, int | float) and np.isfinite(v)
+        ok = ok and (0.0 < v <= 1.0 if k == "decay" else v > 0.0)
+        if not ok:
+            what = "a factor in (0, 1]" if k == "decay" else "a positive number"
+            raise ConfigError(f"tune.precondition.{k}: expected {what}, got {v!r}")
+        out[k] = float(v)
+    return out
 
 
 def default_optimizer(learning_rate: float = 0.05, clip: float = 1.0,
-                      kind: str = "adam", momentum: float | None = None
-                      ) -> optax.GradientTransformation:
+                      kind: str = "adam", momentum: float | None = None,
+                      precondition: dict | None = None) -> optax.GradientTransformation:
     """``kind`` ``"adam"``: adam on the unconstrained leaves with global-norm gradient clipping
     (:func:`clip_by_global_norm`, overflow-safe). ``"normalized"``: steepest descent of fixed
     length, each step ``learning_rate`` times the gradient scaled to unit global norm
     (:func:`normalize_by_global_norm`; no moments, so a step retaken after a rejection follows
-    the gradient at the best params, and ``clip`` is not used). ``momentum`` ``beta`` (only
-    with ``"normalized"``): heavy-ball steps ``learning_rate * t_n``, ``t_n = u_n + beta
-    t_{n-1}`` on the unit-norm gradients ``u_n``: along a valley whose floor falls gently the
-    components that agree from step to step add up (to ``1 / (1 - beta)`` times the step),
-    those that zigzag across it cancel. A retaken step restarts from the best params'
-    trace."""
-    check_optimizer(kind, momentum)
+    the gradient at the best params, and ``clip`` is not used). ``"preconditioned"``: steps of
+    the same length along :func:`precondition_by_gradient_changes`'s direction (its settings
+    ``precondition``, over :data:`PRECONDITION_DEFAULTS`). ``momentum`` ``beta`` (not with
+    ``"adam"``): heavy-ball steps ``learning_rate * t_n``, ``t_n = u_n + beta t_{n-1}`` on
+    the unit-norm directions ``u_n``: along a valley whose floor falls gently the components
+    that agree from step to step add up (to ``1 / (1 - beta)`` times the step), those that
+    zigzag across it cancel. A retaken step restarts from the best params' trace (and
+    preconditioner)."""
+    pc = check_optimizer(kind, momentum, precondition)
     if kind == "adam":
         return optax.chain(clip_by_global_norm(clip), optax.adam(learning_rate))
-    return optax.chain(normalize_by_global_norm(),
-                       optax.sgd(learning_rate, momentum=momentum or None))
+    if kind == "preconditioned":
+        first = precondition_by_gradient_changes(**pc)
+    else:
+        first = normalize_by_global_norm()
+    return optax.chain(first, optax.sgd(learning_rate, momentum=momentum or None))
 
 
 def peak_memory_bytes() -> int | None:

@@ -11,8 +11,13 @@ The ``tune`` section of a config (all keys optional; defaults in :data:`TUNE_DEF
       iterations: 50
       learning_rate: 0.05     # adam on the controller's unconstrained params (log gains)
       optimizer: adam         # or normalized: steps of learning_rate along the gradient
-                              # scaled to unit norm (tune.loop.default_optimizer)
-      momentum: null          # with normalized: a heavy-ball factor in [0, 1) on those steps
+                              # scaled to unit norm (tune.loop.default_optimizer); or
+                              # preconditioned: steps as long, turned away from the directions
+                              # in which the gradient keeps flipping (a zigzag across a valley)
+      precondition: null      # with preconditioned: {floor: 0.1, decay: 0.9, power: 1.0}
+                              # (tune.loop.precondition_by_gradient_changes); null: these
+      momentum: null          # with normalized or preconditioned: a heavy-ball factor in
+                              # [0, 1) on those steps
       learning_rate_end: null # > 0: the rate decays geometrically from learning_rate at the
                               # first iteration to this at the last (null: constant)
       clip: 1.0               # global-norm gradient clipping
@@ -147,8 +152,9 @@ TUNE_DEFAULTS: dict = {
     "iterations": 50,
     "learning_rate": 0.05,
     "learning_rate_end": None,  # the rate at the last iteration, geometric decay (null: constant)
-    "optimizer": "adam",      # or "normalized" (tune.loop.default_optimizer)
-    "momentum": None,         # with "normalized": heavy-ball factor in [0, 1) (null: none)
+    "optimizer": "adam",      # or "normalized", "preconditioned" (tune.loop.default_optimizer)
+    "precondition": None,     # with "preconditioned": {floor, decay, power} (null: defaults)
+    "momentum": None,         # not with "adam": heavy-ball factor in [0, 1) (null: none)
     "clip": 1.0,
     "backtrack": 0.5,         # reject a failed step, retake it this much shorter (null: never)
     "backtrack_tolerance": 1.0,  # a loss over (1 + this) x the best is a failed step
@@ -215,12 +221,13 @@ def check_backtrack(name: str, out: Mapping) -> None:
 
 def optimizer_from(settings: Mapping):
     """:func:`armhand_jax.tune.loop.default_optimizer` of a checked ``tune`` section:
-    ``learning_rate``, ``clip``, ``optimizer`` and ``momentum`` (adam where a section predates
-    the last two)."""
+    ``learning_rate``, ``clip``, ``optimizer``, ``momentum`` and ``precondition`` (adam where
+    a section predates the last three)."""
     from armhand_jax.tune.loop import default_optimizer
 
     return default_optimizer(float(settings["learning_rate"]), float(settings["clip"]),
-                             settings.get("optimizer", "adam"), settings.get("momentum"))
+                             settings.get("optimizer", "adam"), settings.get("momentum"),
+                             settings.get("precondition"))
 
 
 def backtrack_args(settings: Mapping) -> dict:
@@ -345,7 +352,9 @@ def tune_settings(cfg) -> dict:
             raise ConfigError(f"tune.{k}: expected {what} or null, got {v!r}")
     from armhand_jax.tune.loop import check_optimizer
 
-    check_optimizer(out["optimizer"], out["momentum"])
+    pc = check_optimizer(out["optimizer"], out["momentum"], out["precondition"])
+    if pc is not None:  # the preconditioner's settings over their defaults, for the record
+        out["precondition"] = pc
     gu = out["gradient_horizon_until"]
     if gu is not None:
         if isinstance(gu, bool) or not isinstance(gu, int) or gu < 0:
