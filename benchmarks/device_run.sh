@@ -22,7 +22,8 @@ export JAX_COMPILATION_CACHE_DIR=${JAX_CACHE:-/tmp/armhand_jax_cache}
 # for tune.gradient_horizon_until (the exact gradient from that iteration; folder _ghu<value>);
 # SIM_ITERATIONS for sim.iterations, the contact solver's iterations (folder _it<value>);
 # TUNE_OPTIMIZER for tune.optimizer (adam or normalized; folder _opt<value>); TUNE_MOMENTUM
-# for tune.momentum (with normalized; folder _mo<value>);
+# for tune.momentum (not with adam; folder _mo<value>); TUNE_PRECONDITION for tune.precondition
+# (with TUNE_OPTIMIZER=preconditioned, a mapping such as "{floor: 0.1}"; folder _pc);
 # CMP_REUSE: a
 # tuning.py results file whose CMA-ES and random search compare_tuned takes instead of
 # running them (benchmarks/tuning.py --reuse); CMP_METHODS: compare_tuned's --methods
@@ -36,9 +37,10 @@ wc=(); [ -n "${TUNE_WORLD_CLIP:-}" ] && wc=(--set "tune.world_clip=$TUNE_WORLD_C
 [ -n "${SIM_ITERATIONS:-}" ] && wc+=(--set "sim.iterations=$SIM_ITERATIONS")
 [ -n "${TUNE_OPTIMIZER:-}" ] && wc+=(--set "tune.optimizer=$TUNE_OPTIMIZER")
 [ -n "${TUNE_MOMENTUM:-}" ] && wc+=(--set "tune.momentum=$TUNE_MOMENTUM")
+[ -n "${TUNE_PRECONDITION:-}" ] && wc+=(--set "tune.precondition=$TUNE_PRECONDITION")
 wcdir=${TUNE_WORLD_CLIP:+_wc$TUNE_WORLD_CLIP}${TUNE_RESAMPLE:+_rs$TUNE_RESAMPLE}${TUNE_SMOOTHING:+_sm}
 wcdir=$wcdir${TUNE_HORIZON:+_gh$TUNE_HORIZON}${TUNE_LR:+_lr$TUNE_LR}${TUNE_LR_END:+_lre$TUNE_LR_END}${TUNE_GROWTH:+_bg$TUNE_GROWTH}
-wcdir=$wcdir${TUNE_HORIZON_UNTIL:+_ghu$TUNE_HORIZON_UNTIL}${SIM_ITERATIONS:+_it$SIM_ITERATIONS}${TUNE_OPTIMIZER:+_opt$TUNE_OPTIMIZER}${TUNE_MOMENTUM:+_mo$TUNE_MOMENTUM}
+wcdir=$wcdir${TUNE_HORIZON_UNTIL:+_ghu$TUNE_HORIZON_UNTIL}${SIM_ITERATIONS:+_it$SIM_ITERATIONS}${TUNE_OPTIMIZER:+_opt$TUNE_OPTIMIZER}${TUNE_MOMENTUM:+_mo$TUNE_MOMENTUM}${TUNE_PRECONDITION:+_pc}
 reuse=(); [ -n "${CMP_REUSE:-}" ] && reuse=(--reuse "$CMP_REUSE")
 steps=("$@")
 [ ${#steps[@]} -eq 0 ] && steps=(planar tune_ch4 ch5 tune_ch4_x5 compare_ch4)

@@ -66,7 +66,7 @@ def _gradient_from_run(run_dir, task, s, W, held) -> dict:
               "learning_rate_end", "clip", "backtrack", "backtrack_tolerance", "backtrack_diverged",
               "backtrack_growth",
               "world_clip", "diverged_loss", "resample", "smoothing", "gradient_horizon",
-              "gradient_horizon_until", "optimizer", "momentum"):
+              "gradient_horizon_until", "optimizer", "momentum", "precondition"):
         there = rs.get(k, TUNE_DEFAULTS.get(k))  # a key newer than the run: its default
         if k in s and json.dumps(there, sort_keys=True, default=str) != json.dumps(
                 s[k], sort_keys=True, default=str):
@@ -88,7 +88,7 @@ def _gradient_from_run(run_dir, task, s, W, held) -> dict:
 #: same under any of them): a gradient-free method of a results file whose overrides differ
 #: from this run's in these only is still reused (``--reuse``)
 GRADIENT_ONLY = ("tune.smoothing", "tune.gradient_horizon", "tune.gradient_horizon_until",
-                 "tune.optimizer", "tune.momentum", "tune.learning_rate",
+                 "tune.optimizer", "tune.momentum", "tune.precondition", "tune.learning_rate",
                  "tune.learning_rate_end", "tune.clip",
                  "tune.backtrack", "tune.backtrack_tolerance", "tune.backtrack_diverged",
                  "tune.backtrack_growth",
@@ -162,7 +162,7 @@ def _gradient_record(h, W, s, wall, best_iteration, heldout, params) -> dict:
         "step_s_median": float(np.median(steps[1:])) if len(steps) > 1 else None,
         "nonfinite_grad_iterations": int(sum(x["nonfinite_grad_entries"] > 0 for x in h)),
         "learning_rate": float(s["learning_rate"]), "optimizer": s.get("optimizer", "adam"),
-        "momentum": s.get("momentum"),
+        "momentum": s.get("momentum"), "precondition": s.get("precondition"),
         "learning_rate_end": s.get("learning_rate_end"), "backtrack": s["backtrack"],
         "backtrack_growth": s.get("backtrack_growth"),
         "rejected_steps": int(sum(x.get("rejected", 0) for x in h)),
