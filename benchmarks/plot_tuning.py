@@ -4,7 +4,8 @@ Issue 8's target reads off this figure: the gradient reaches CMA-ES's best loss 
 horizontal line) left of the dotted vertical line, a tenth of the world-rollouts CMA-ES needed
 to get there. Each input is a results file of ``benchmarks/tuning.py`` or a collection of them
 (a JSON object whose values are such results, as the raw files in ``benchmarks/results``
-that hold several runs); ``FILE:KEY`` picks one result of a collection, ``=LABEL`` after
+that hold several runs); ``FILE:KEY`` picks one result of a collection (``FILE:A.B`` one
+nested deeper, as ``damped.comparison``), ``=LABEL`` after
 either names its curve. The gradient-free methods are drawn once, from the first input that holds
 them; every input's gradient is drawn, labelled by its key (or the label given).
 
@@ -42,6 +43,16 @@ def load_inputs(specs: list[str]) -> list[tuple[str, dict]]:
             if key:
                 raise SystemExit(f"{path} is one result: it has no key {key!r}")
             out.append((label or path.rsplit("/", 1)[-1].removesuffix(".json"), d))
+            continue
+        if key and "." in key:  # a dotted path into nested collections: damped.comparison
+            node = d
+            for part in key.split("."):
+                if not isinstance(node, dict) or part not in node:
+                    raise SystemExit(f"{path}: no {part!r} on the path {key!r}")
+                node = node[part]
+            if not _is_result(node):
+                raise SystemExit(f"{path}: {key!r} is not a tuning.py result")
+            out.append((label or key, node))
             continue
         found = {k: v for k, v in d.items() if _is_result(v)} if isinstance(d, dict) else {}
         if not found:

@@ -54,3 +54,14 @@ def test_a_wrong_key_lists_the_results_there(pt, tmp_path):
     q.write_text(json.dumps({"x": 1}))
     with pytest.raises(SystemExit, match="neither a tuning.py result"):
         pt.load_inputs([str(q)])
+
+
+def test_a_dotted_key_picks_a_result_nested_deeper(pt, tmp_path):
+    p = tmp_path / "raw.json"
+    p.write_text(json.dumps({"damped": {"comparison": _res([3.0, 2.0]), "tune": {}}}))
+    (lab, res), = pt.load_inputs([f"{p}:damped.comparison=adam"])
+    assert lab == "adam" and res["methods"]["gradient"]["losses"] == [3.0, 2.0]
+    with pytest.raises(SystemExit, match="no 'comparsion' on the path"):
+        pt.load_inputs([f"{p}:damped.comparsion"])
+    with pytest.raises(SystemExit, match="'damped.tune' is not a tuning.py result"):
+        pt.load_inputs([f"{p}:damped.tune"])
