@@ -44,7 +44,9 @@ def load_inputs(specs: list[str]) -> list[tuple[str, dict]]:
                 raise SystemExit(f"{path} is one result: it has no key {key!r}")
             out.append((label or path.rsplit("/", 1)[-1].removesuffix(".json"), d))
             continue
-        if key and "." in key:  # a dotted path into nested collections: damped.comparison
+        if key and "." in key and not (isinstance(d, dict) and key in d):
+            # a dotted path into nested collections (damped.comparison); a key that holds a
+            # dot itself (seed1_lr0.5) is taken as it is
             node = d
             for part in key.split("."):
                 if not isinstance(node, dict) or part not in node:

@@ -58,9 +58,12 @@ def test_a_wrong_key_lists_the_results_there(pt, tmp_path):
 
 def test_a_dotted_key_picks_a_result_nested_deeper(pt, tmp_path):
     p = tmp_path / "raw.json"
-    p.write_text(json.dumps({"damped": {"comparison": _res([3.0, 2.0]), "tune": {}}}))
+    p.write_text(json.dumps({"damped": {"comparison": _res([3.0, 2.0]), "tune": {}},
+                             "lr0.5": _res([4.0])}))
     (lab, res), = pt.load_inputs([f"{p}:damped.comparison=adam"])
     assert lab == "adam" and res["methods"]["gradient"]["losses"] == [3.0, 2.0]
+    (lab, res), = pt.load_inputs([f"{p}:lr0.5"])  # a key with a dot of its own
+    assert lab == "lr0.5" and res["methods"]["gradient"]["losses"] == [4.0]
     with pytest.raises(SystemExit, match="no 'comparsion' on the path"):
         pt.load_inputs([f"{p}:damped.comparsion"])
     with pytest.raises(SystemExit, match="'damped.tune' is not a tuning.py result"):
