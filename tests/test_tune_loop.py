@@ -672,6 +672,10 @@ def test_preconditioned_steps_follow_the_formula_and_turn_along_a_zigzagging_val
     assert along[-1] > 0.9  # after the flips: mostly along the floor (x0)
     zero, _ = opt.update({"a": jnp.zeros(2), "b": jnp.array(0.0)}, opt.init(p), p)
     assert all(bool(jnp.all(x == 0)) for x in jax.tree.leaves(zero))
+    # entries whose squares overflow float32 still give a step of the learning rate
+    huge, _ = opt.update({"a": jnp.array([3e20, 4e20], jnp.float32),
+                          "b": jnp.array(0.0, jnp.float32)}, opt.init(p), p)
+    np.testing.assert_allclose(np.asarray(huge["a"]), [-lr * 0.6, -lr * 0.8], rtol=1e-5)
 
 
 def test_preconditioned_descends_a_narrow_valley_that_normalized_steps_zigzag_across():

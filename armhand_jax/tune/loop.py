@@ -175,8 +175,8 @@ def precondition_by_gradient_changes(floor: float = 0.1, decay: float = 0.9,
         v, _ = ravel_pytree(params)
         return {"C": jnp.zeros((v.size, v.size), v.dtype), "u": jnp.zeros_like(v)}
 
-    def unit(v):
-        n = jnp.linalg.norm(v)
+    def unit(v):  # overflow-safe (tree_norm): closed-loop gradients can pass 1e19
+        n = tree_norm(v)
         return jnp.where(n > 0, v / jnp.where(n > 0, n, 1.0), 0.0)
 
     def update(updates, state, params=None):
