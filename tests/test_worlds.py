@@ -502,6 +502,31 @@ def test_mjx_steps_the_wam_world_like_mujoco(wam_world):
     _mjx_matches_mujoco(wam_world)
 
 
+@pytest.fixture(scope="module")
+def frictionless_ellipse_world():
+    cfg = load_config("configs/ch4_regrasp.yaml").with_overrides(["world.params.friction=0.0"])
+    return worlds.build(cfg.world, cfg.sim)
+
+
+def test_a_frictionless_pad_pair_gets_mujocos_smallest_friction(frictionless_ellipse_world):
+    """``friction: 0`` writes MuJoCo's bound mjMINMU (1e-5) into the pad pairs, the value
+    MuJoCo C uses for it, so that MJX (which takes a pair's friction as it is) steps alike."""
+    m = frictionless_ellipse_world.mj_model
+    assert m.npair == 4
+    np.testing.assert_array_equal(m.pair_friction[:, :2], mujoco.mjMINMU)
+    np.testing.assert_allclose(m.pair_friction[:, 2:], [[0.005, 1e-4, 1e-4]] * 4)
+    cfg = load_config("configs/ch4_regrasp.yaml")  # friction 0.1: as written
+    np.testing.assert_allclose(worlds.build(cfg.world, cfg.sim).mj_model.pair_friction[:, :2],
+                               0.1)
+
+
+@pytest.mark.slow  # an MJX compilation of the mesh ellipse
+def test_mjx_steps_the_frictionless_planar_ellipse_world_like_mujoco(frictionless_ellipse_world):
+    """With the pads' friction written as 0, MJX's elliptic cone stepped the regrasp 1.8 (joint
+    positions) away from MuJoCo C in 10 steps; at mjMINMU it matches."""
+    _mjx_matches_mujoco(frictionless_ellipse_world)
+
+
 def test_elastic_environment_is_the_spring_of_4_10():
     """h_e = -K_e (x_o - x_r) with K_e = diag{5 N/mm, 5 N/mm, 0} and x_r = [0, 60 mm, 0]: the
     passive forces MuJoCo applies to the object's joints at a displaced pose."""

@@ -38,6 +38,19 @@ def fmt(x) -> str:
     return " ".join(f"{v:.17g}" for v in arr)
 
 
+def contact_friction(sliding: float, torsional: float = 0.005, rolling: float = 1e-4) -> list:
+    """The five friction coefficients of a ``<pair>`` (sliding twice, torsional, rolling
+    twice), each at least ``mujoco.mjMINMU`` (1e-5). MuJoCo C raises smaller ones to that
+    bound when it builds the constraints; MJX takes them as they are, and its elliptic cone
+    with a zero coefficient steps differently from MuJoCo C (the planar ellipse world with
+    friction 0: joint positions 1.8 apart after 10 steps, 1.4e-7 with 1e-5). So a
+    frictionless pair (``friction: 0``) steps alike in both engines."""
+    import mujoco
+
+    lo = float(mujoco.mjMINMU)
+    return [max(float(v), lo) for v in (sliding, sliding, torsional, rolling, rolling)]
+
+
 def sim_settings(sim: Mapping | None) -> dict:
     """The solver settings of a sim section, defaults filled in and values checked."""
     sim = dict(sim or {})

@@ -65,7 +65,7 @@ import numpy as np
 
 from armhand_jax.errors import ConfigError
 from armhand_jax.worlds import _ik
-from armhand_jax.worlds._mjcf import fmt, keyframe_block, option_block
+from armhand_jax.worlds._mjcf import contact_friction, fmt, keyframe_block, option_block
 
 OBJECTS = ("box", "ellipse")
 N_LINKS = 7  # per arm/hand manipulator: arm links 1-2, finger links 3-5 and 6-7
@@ -434,7 +434,7 @@ def _asset_xml(obj: str, p: Mapping) -> str:
 def mjcf(obj: str, p: Mapping, sim: Mapping | None, keyframe: str = "") -> str:
     """The MJCF text of the planar world (``keyframe``: an optional ``<keyframe>`` block)."""
     c = p["contact"]
-    fr = [p["friction"], p["friction"], 0.005, 0.0001, 0.0001]
+    fr = contact_friction(p["friction"])
     pairs = "".join(
         f'    <pair name="pad{f}_object" geom1="pad{f}_geom" geom2="object_geom" '
         f'condim="{int(c["condim"])}" friction="{fmt(fr)}" solref="{fmt(c["solref"])}" '

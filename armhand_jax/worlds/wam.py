@@ -63,7 +63,7 @@ import numpy as np
 
 from armhand_jax.errors import ConfigError
 from armhand_jax.worlds import _ik
-from armhand_jax.worlds._mjcf import fmt, keyframe_block, option_block
+from armhand_jax.worlds._mjcf import contact_friction, fmt, keyframe_block, option_block
 from armhand_jax.worlds.planar import contact_stiffness, merge
 
 OBJECTS = ("handle_box",)
@@ -328,14 +328,14 @@ def mjcf(obj: str, p: Mapping, sim: Mapping | None, keyframe: str = "", *,
     if layout is None:
         layout = grasp_layout(p)
     c = p["contact"]
-    fr = [p["friction"], p["friction"], 0.005, 0.0001, 0.0001]
+    fr = contact_friction(p["friction"])
     pairs = "".join(
         f'    <pair name="pad{f}_object" geom1="f{f}_pad_geom" geom2="object_geom" '
         f'condim="{int(c["condim"])}" friction="{fmt(fr)}" solref="{fmt(c["solref"])}" '
         f'solimp="{fmt(c["solimp"])}" margin="{fmt(c["margin"])}"/>\n' for f in range(1, 4))
     tf = p["table"]["friction"]
     pairs += (f'    <pair name="object_table" geom1="object_geom" geom2="table" condim="3" '
-              f'friction="{fmt([tf, tf, 0.005, 0.0001, 0.0001])}" solref="0.005 1" '
+              f'friction="{fmt(contact_friction(tf))}" solref="0.005 1" '
               f'solimp="0.95 0.99 0.001"/>\n')
     ratio = p["hand"]["coupling_ratio"]
     eqs = "".join(f'    <joint name="f{f}_coupling" joint1="f{f}_j2" joint2="f{f}_j1" '
