@@ -40,7 +40,11 @@ world:
 sim:
   timestep: 0.001
   iterations: 4
-  ls_iterations: 8
+  # MuJoCo C's line search needs 16 here where MJX's meets its tolerance in 8: with 8, CPU
+  # MuJoCo scored tuned gains 19.9 on 8 held-out worlds where MJX scored 6.42, all of it in the
+  # force term of the sliding pads; with 16 (and 50) both give 6.42 (benchmarks/RESULTS.md,
+  # 2026-12-25, "the line search's cap")
+  ls_iterations: 16
   duration: 3.0
   substeps: 1
   seed: 0

@@ -527,6 +527,82 @@ def test_mjx_steps_the_frictionless_planar_ellipse_world_like_mujoco(frictionles
     _mjx_matches_mujoco(frictionless_ellipse_world)
 
 
+SLIDING_STATES = "tests/data/ch4_sliding_states.npz"  # tests/data/make_ch4_sliding_states.py
+
+
+@pytest.fixture(scope="module")
+def sliding_regrasp():
+    """The regrasp world at the 8 solver iterations its states were recorded with (the config's
+    line search), and 100 CPU MuJoCo states of its pads sliding under tuned gains."""
+    cfg = load_config("configs/ch4_regrasp.yaml").with_overrides(["sim.iterations=8"])
+    m = worlds.build(cfg.world, cfg.sim).mj_model
+    with np.load(SLIDING_STATES) as f:
+        states = {k: f[k] for k in f.files}
+    assert states["qpos"].shape == (100, m.nq)
+    return m, states
+
+
+def _mujoco_steps(m, states, ls_iterations=None):
+    """qvel after one ``mj_step`` from each recorded state (optionally another line search
+    cap); rows (100, nv)."""
+    import copy
+
+    if ls_iterations is not None:
+        m = copy.copy(m)
+        m.opt.ls_iterations = ls_iterations
+    d = mujoco.MjData(m)
+    out = []
+    for i in range(len(states["qpos"])):
+        for k, v in states.items():
+            getattr(d, k)[:] = v[i]
+        mujoco.mj_step(m, d)
+        out.append(d.qvel.copy())
+    return np.array(out)
+
+
+def _relative(a, b):
+    return np.abs(a - b).max(axis=1) / np.maximum(1.0, np.abs(b).max(axis=1))
+
+
+def test_the_regrasp_configs_line_search_cap_lets_mujoco_converge_on_sliding_pads(
+        sliding_regrasp):
+    """MuJoCo C's line search at the config's ``sim.ls_iterations`` (16) gives the converged
+    step (the one with 100) from every recorded state of the sliding pads; at the earlier cap
+    of 8 it stopped short in a third of them, by up to 0.4 of the velocities. That cap made
+    CPU MuJoCo score tuned gains 19.9 where MJX scored 6.42 (benchmarks/RESULTS.md)."""
+    m, states = sliding_regrasp
+    assert m.opt.ls_iterations == 16
+    ref = _mujoco_steps(m, states, ls_iterations=100)
+    assert _relative(_mujoco_steps(m, states), ref).max() < 1e-9
+    short = _relative(_mujoco_steps(m, states, ls_iterations=8), ref)
+    assert (short > 1e-3).sum() >= 10 and short.max() > 0.1
+
+
+@pytest.mark.slow  # an MJX compilation of the mesh ellipse
+def test_mjx_steps_the_sliding_pads_like_converged_mujoco(sliding_regrasp):
+    """From the same states MJX (float32, the config's settings) takes MuJoCo C's converged
+    step to 1e-3 of the velocities (median about 1e-6), and not the step of C's cap of 8."""
+    import jax
+    from mujoco import mjx
+
+    m, states = sliding_regrasp
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=".*coplanar face with more than 20")
+        mx = mjx.put_model(m, impl="jax")
+    step = jax.jit(mjx.step)
+    d = mujoco.MjData(m)
+    got = []
+    for i in range(len(states["qpos"])):
+        for k, v in states.items():
+            getattr(d, k)[:] = v[i]
+        got.append(np.asarray(step(mx, mjx.put_data(m, d, impl="jax")).qvel))
+    got = np.array(got)
+    assert np.all(np.isfinite(got))
+    err = _relative(got, _mujoco_steps(m, states))
+    assert err.max() < 1e-3 and np.median(err) < 1e-5
+    assert _relative(got, _mujoco_steps(m, states, ls_iterations=8)).max() > 0.1
+
+
 def test_elastic_environment_is_the_spring_of_4_10():
     """h_e = -K_e (x_o - x_r) with K_e = diag{5 N/mm, 5 N/mm, 0} and x_r = [0, 60 mm, 0]: the
     passive forces MuJoCo applies to the object's joints at a displaced pose."""
