@@ -462,7 +462,7 @@ def test_wam_nominal_model_scales_arm_hand_and_object_masses(wam_world):
 # ----------------------------------------------------------------------------------------
 # MJX: one compiled step per world agrees with MuJoCo C
 # ----------------------------------------------------------------------------------------
-def _mjx_matches_mujoco(world, steps=10):
+def _assert_mjx_steps_like_mujoco(world, steps=10):
     import jax
     import jax.numpy as jnp
     from mujoco import mjx
@@ -489,17 +489,17 @@ def _mjx_matches_mujoco(world, steps=10):
 
 @pytest.mark.slow  # 26 s on 2 cores (MJX compile of the mesh ellipse)
 def test_mjx_steps_the_planar_ellipse_world_like_mujoco(ellipse_world):
-    _mjx_matches_mujoco(ellipse_world)
+    _assert_mjx_steps_like_mujoco(ellipse_world)
 
 
 @pytest.mark.slow
 def test_mjx_steps_the_planar_box_world_like_mujoco(box_world):
-    _mjx_matches_mujoco(box_world)
+    _assert_mjx_steps_like_mujoco(box_world)
 
 
 @pytest.mark.slow
 def test_mjx_steps_the_wam_world_like_mujoco(wam_world):
-    _mjx_matches_mujoco(wam_world)
+    _assert_mjx_steps_like_mujoco(wam_world)
 
 
 @pytest.fixture(scope="module")
@@ -524,7 +524,7 @@ def test_a_frictionless_pad_pair_gets_mujocos_smallest_friction(frictionless_ell
 def test_mjx_steps_the_frictionless_planar_ellipse_world_like_mujoco(frictionless_ellipse_world):
     """With the pads' friction written as 0, MJX's elliptic cone stepped the regrasp 1.8 (joint
     positions) away from MuJoCo C in 10 steps; at mjMINMU it matches."""
-    _mjx_matches_mujoco(frictionless_ellipse_world)
+    _assert_mjx_steps_like_mujoco(frictionless_ellipse_world)
 
 
 SLIDING_STATES = "tests/data/ch4_sliding_states.npz"  # tests/data/make_ch4_sliding_states.py
