@@ -6,6 +6,7 @@ import warnings
 import mujoco
 import numpy as np
 import pytest
+from bench import load_benchmark
 
 from armhand_jax import ConfigError, worlds
 from armhand_jax.config import load_config
@@ -528,6 +529,8 @@ def test_mjx_steps_the_frictionless_planar_ellipse_world_like_mujoco(frictionles
 
 
 SLIDING_STATES = "tests/data/ch4_sliding_states.npz"  # tests/data/make_ch4_sliding_states.py
+# stepping recorded states in MuJoCo C and MJX, and scoring the steps: the benchmark's own
+CONV = load_benchmark("solver_convergence")
 
 
 @pytest.fixture(scope="module")
@@ -542,26 +545,9 @@ def sliding_regrasp():
     return m, states
 
 
-def _mujoco_steps(m, states, ls_iterations=None):
-    """qvel after one ``mj_step`` from each recorded state (optionally another line search
-    cap); rows (100, nv)."""
-    import copy
-
-    if ls_iterations is not None:
-        m = copy.copy(m)
-        m.opt.ls_iterations = ls_iterations
-    d = mujoco.MjData(m)
-    out = []
-    for i in range(len(states["qpos"])):
-        for k, v in states.items():
-            getattr(d, k)[:] = v[i]
-        mujoco.mj_step(m, d)
-        out.append(d.qvel.copy())
-    return np.array(out)
-
-
-def _relative(a, b):
-    return np.abs(a - b).max(axis=1) / np.maximum(1.0, np.abs(b).max(axis=1))
+def _caps(m, ls_iterations=None):
+    """The model's (iterations, ls_iterations), the line search's cap replaced if given."""
+    return m.opt.iterations, m.opt.ls_iterations if ls_iterations is None else ls_iterations
 
 
 def test_the_regrasp_configs_line_search_cap_lets_mujoco_converge_on_sliding_pads(
@@ -572,9 +558,9 @@ def test_the_regrasp_configs_line_search_cap_lets_mujoco_converge_on_sliding_pad
     CPU MuJoCo score tuned gains 19.9 where MJX scored 6.42 (benchmarks/RESULTS.md)."""
     m, states = sliding_regrasp
     assert m.opt.ls_iterations == 16
-    ref = _mujoco_steps(m, states, ls_iterations=100)
-    assert _relative(_mujoco_steps(m, states), ref).max() < 1e-9
-    short = _relative(_mujoco_steps(m, states, ls_iterations=8), ref)
+    ref = CONV.mujoco_steps(m, states, _caps(m, 100))
+    assert CONV.score(CONV.mujoco_steps(m, states, _caps(m)), ref).max() < 1e-9
+    short = CONV.score(CONV.mujoco_steps(m, states, _caps(m, 8)), ref)
     assert (short > 1e-3).sum() >= 10 and short.max() > 0.1
 
 
@@ -582,25 +568,12 @@ def test_the_regrasp_configs_line_search_cap_lets_mujoco_converge_on_sliding_pad
 def test_mjx_steps_the_sliding_pads_like_converged_mujoco(sliding_regrasp):
     """From the same states MJX (float32, the config's settings) takes MuJoCo C's converged
     step to 1e-3 of the velocities (median about 1e-6), and not the step of C's cap of 8."""
-    import jax
-    from mujoco import mjx
-
     m, states = sliding_regrasp
-    with warnings.catch_warnings():
-        warnings.filterwarnings("ignore", message=".*coplanar face with more than 20")
-        mx = mjx.put_model(m, impl="jax")
-    step = jax.jit(mjx.step)
-    d = mujoco.MjData(m)
-    got = []
-    for i in range(len(states["qpos"])):
-        for k, v in states.items():
-            getattr(d, k)[:] = v[i]
-        got.append(np.asarray(step(mx, mjx.put_data(m, d, impl="jax")).qvel))
-    got = np.array(got)
+    got = CONV.mjx_steps(m, states, _caps(m))
     assert np.all(np.isfinite(got))
-    err = _relative(got, _mujoco_steps(m, states))
+    err = CONV.score(got, CONV.mujoco_steps(m, states, _caps(m)))
     assert err.max() < 1e-3 and np.median(err) < 1e-5
-    assert _relative(got, _mujoco_steps(m, states, ls_iterations=8)).max() > 0.1
+    assert CONV.score(got, CONV.mujoco_steps(m, states, _caps(m, 8))).max() > 0.1
 
 
 def test_elastic_environment_is_the_spring_of_4_10():
